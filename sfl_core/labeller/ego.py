@@ -1,0 +1,139 @@
+"""Robust initial ego motion: several hypotheses, each refined, the best kept by a robust score.
+
+Plain ICP from the identity is not safe: on an already ego-compensated pair it drifts off the
+identity, pulled by moving objects, and on scenes where many points move it locks onto them. So
+the initialiser scores candidate transforms by a truncated nearest-neighbour distance
+(``mean(min(d, tau))``: points with no correspondence, such as movers or newly seen surfaces, cost
+a constant and cannot pull) and keeps the best of:
+
+- the identity (no motion) and a coarse search over forward/sideways translations and yaw (the
+  motion of a vehicle between two scans 0.1 s apart), scored on a subsample;
+- robust point-to-plane ICP (open3d, Tukey kernel) with shrinking correspondence distances,
+  started from the best coarse hypothesis and from the identity.
+
+The gradient optimiser refines the kept transform together with the boxes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..ops.knn import NNIndex
+from ..ops.so3 import make_transform, yaw_rotation
+
+
+@dataclass(frozen=True)
+class EgoInitConfig:
+    """How the initial ego motion is found."""
+
+    score_truncation: float = 0.3
+    """tau (m): nearest-neighbour distances are capped at this in the candidate score."""
+    score_points: int = 1024
+    """Source points (deterministic subsample) used to score coarse candidates."""
+    search_forward: tuple[float, float, float] = (-2.0, 2.0, 0.5)
+    """Coarse search over forward translation (m): start, stop, step (0.1 s at up to 20 m/s)."""
+    search_lateral: tuple[float, float, float] = (-0.5, 0.5, 0.5)
+    """Coarse search over sideways translation (m): start, stop, step."""
+    search_yaw_deg: tuple[float, float, float] = (-3.0, 3.0, 1.5)
+    """Coarse search over yaw (degrees): start, stop, step."""
+    icp_distances: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1)
+    """Correspondence distances (m) of the ICP stages, coarse to fine."""
+    icp_iterations: int = 30
+    """Iterations per ICP stage."""
+    normals_knn: int = 30
+    """Neighbours for the target normals used by point-to-plane ICP."""
+
+
+def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+def _arange(spec: tuple[float, float, float]) -> np.ndarray:
+    start, stop, step = spec
+    n = int(round((stop - start) / step)) + 1 if step > 0 else 1
+    return start + step * np.arange(max(n, 1))
+
+
+def coarse_candidates(config: EgoInitConfig) -> np.ndarray:
+    """All coarse-search transforms, (C,4,4) float64, the identity first."""
+    out = [np.eye(4)]
+    for yaw in np.radians(_arange(config.search_yaw_deg)):
+        R = yaw_rotation(yaw)
+        for dx in _arange(config.search_forward):
+            for dy in _arange(config.search_lateral):
+                if dx == 0 and dy == 0 and yaw == 0:
+                    continue
+                out.append(make_transform(R, np.array([dx, dy, 0.0])))
+    return np.stack(out)
+
+
+def robust_score(T: np.ndarray, src: np.ndarray, index: NNIndex, tau: float) -> float:
+    """mean(min(NN distance of T @ src to the target, tau)); lower is better."""
+    d, _ = index.query(_apply(T, src).astype(np.float64), distance_upper_bound=tau)
+    return float(np.minimum(d, tau).mean())
+
+
+def estimate_ego(
+    src: np.ndarray,
+    tgt: np.ndarray,
+    *,
+    config: EgoInitConfig = EgoInitConfig(),
+    tgt_normals: np.ndarray | None = None,
+    index: NNIndex | None = None,
+) -> tuple[np.ndarray, dict]:
+    """Initial ego transform mapping ``src`` into ``tgt``'s frame.
+
+    src: (n,3) float32 source points (non-ground), sensor frame of scan 1, z up.
+    tgt: (m,3) float32 target points (non-ground), sensor frame of scan 2.
+    tgt_normals: (m,3) optional target normals (estimated when absent).
+    index: optional KD-tree over ``tgt`` to reuse.
+    Returns ``(T (4,4) float64, report)`` where report holds the score of every hypothesis family.
+    """
+    import open3d as o3d
+
+    if len(src) < 10 or len(tgt) < 10:
+        raise ValueError(f"too few points to estimate the ego motion ({len(src)} source, {len(tgt)} target)")
+    tau = config.score_truncation
+    index = index or NNIndex(tgt.astype(np.float64))
+    rng = np.random.default_rng(0)
+    sub = src if len(src) <= config.score_points else src[rng.choice(len(src), config.score_points, replace=False)]
+
+    cands = coarse_candidates(config)
+    moved = np.einsum("cij,nj->cni", cands[:, :3, :3], sub) + cands[:, None, :3, 3]  # (C, n, 3)
+    d, _ = index.query(moved.reshape(-1, 3), distance_upper_bound=tau)
+    scores = np.minimum(d, tau).reshape(len(cands), -1).mean(axis=1)
+    best_coarse = int(np.argmin(scores))
+    report = {"identity": float(scores[0]), "coarse": float(scores[best_coarse])}
+
+    ps = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src.astype(np.float64)))
+    pt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt.astype(np.float64)))
+    if tgt_normals is not None:
+        pt.normals = o3d.utility.Vector3dVector(tgt_normals.astype(np.float64))
+    else:
+        pt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(config.normals_knn))
+    reg = o3d.pipelines.registration
+    criteria = reg.ICPConvergenceCriteria(max_iteration=config.icp_iterations)
+
+    hypotheses = [("identity", np.eye(4)), ("coarse", cands[best_coarse])]
+    for name, start in (("icp_from_coarse", cands[best_coarse]), ("icp_from_identity", np.eye(4))):
+        if name == "icp_from_identity" and best_coarse == 0:
+            continue
+        T = start.copy()
+        for dist in config.icp_distances:
+            est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
+            T = np.asarray(reg.registration_icp(ps, pt, dist, T, est, criteria).transformation)
+        hypotheses.append((name, T))
+
+    best_name, best_T, best_score = "", np.eye(4), np.inf
+    for name, T in hypotheses:
+        s = robust_score(T, src, index, tau)
+        report[f"{name}_full"] = s
+        if s < best_score:
+            best_name, best_T, best_score = name, T, s
+    report["chosen"] = best_name
+    # Project onto SO(3) to remove the drift of repeated float products.
+    U, _, Vt = np.linalg.svd(best_T[:3, :3])
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return make_transform(R, best_T[:3, 3]), report

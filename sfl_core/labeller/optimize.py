@@ -1,0 +1,388 @@
+"""Joint optimisation of boxes, ego motion, per-box rigid motions and motion probabilities.
+
+Paper section 3.2 (RSF-style). Parameters, all in the source frame unless stated:
+
+- ego motion: a rotation vector (composed on the initial rotation) and a translation, so
+  ``p_tgt = R_e p + t_e`` is always a proper rigid transform (no SVD projection needed);
+- per box k: centre offset (3), log-size (3) and heading offset from its anchor; a rigid motion
+  about its ego-moved centre: yaw ``theta_k`` and an x-y translation ``t_k`` (target frame); a
+  motion-probability logit, ``P_k = sigmoid(logit_k)``.
+
+Soft membership ``w_k(p)`` of source point p in box k is the product over the box axes of
+``sigmoid(alpha (q + s/2)) - sigmoid(alpha (q - s/2))`` (the "step-like boxes made
+differentiable"), evaluated only on each box's candidate points (a KD-tree query refreshed on a
+schedule), never on a dense box x point grid.
+
+Loss per point, a mixture of the two explanations of where it went (equations 2-3):
+
+    static share  s(p) = clamp(1 - sum_k w_k(p) P_k, 0, 1)
+    L_bg = sum_p s(p) rho(d_bg(p)) / n          d_bg: NN distance of the ego-warped point
+    L_fg = sum_k sum_p w_k(p) P_k (rho(d_k(p)) + eps) / n
+                                                d_k: NN distance of the box-warped point
+
+Every point enters L_bg (weighted by how static it is), so points outside every box constrain the
+ego motion too (the official code only used points inside boxes). ``d`` uses the target's normals
+(the paper's ``N_T (+) PC_T``): the neighbour is found in xyz by the KD-tree (a 6-D search was 4x
+slower), and the distance is mostly point-to-plane along the target normal, plus a small
+point-to-point part and the normal difference. Plain point-to-point distances reward boxes that
+slide along walls: the ring pattern of a LiDAR moves with the sensor, so a wall's points match
+better shifted than in place, an artefact that point-to-plane distances do not have. ``rho`` is
+a distance truncated at ``tau``: points with no true correspondence cost a constant and cannot
+pull. ``eps`` is the price of declaring motion. Regularisers: heading (a moving box's heading
+follows its motion), yaw (small per-box rotations), mass (moving boxes want points), dimensions
+(log-sizes near the anchor's). Optional reverse term (the paper's delta, read as the
+target-to-warped half of a two-sided Chamfer distance): each target point's NN distance to the
+source warped by its currently most likely motion.
+
+Correspondences are indices found without gradient and refreshed every ``nn_every`` iterations;
+distances to them are recomputed in torch with gradient (ICP-like alternation inside Adam).
+
+Adaptive alpha (the membership slope), switchable by ``alpha_rule``:
+- ``fixed``: alpha stays ``alpha``;
+- ``anneal``: alpha grows geometrically from ``alpha_start`` to ``alpha`` (soft boxes first, which
+  reach farther points, then sharp ones);
+- ``paper``: alpha follows the variance of the background NN residuals relative to its first
+  value (lower variance, so fewer movers, gives a smaller alpha and so lower memberships), as the
+  paper describes;
+- ``official``: the released code's direction (alpha rises slowly while the variance is small,
+  drops when it is large).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from ..ops.knn import NNIndex
+from ..ops.membership import box_candidates, soft_membership_sparse
+from ..ops.so3 import so3_exp_torch, yaw_rotation_torch
+
+ALPHA_RULES = ("fixed", "anneal", "paper", "official")
+
+
+@dataclass(frozen=True)
+class OptimizeConfig:
+    """Optimiser settings and loss weights."""
+
+    iterations: int = 300
+    """Maximum Adam iterations."""
+    lr: float = 0.015
+    """Base learning rate (box centre, size, heading, motion translation)."""
+    lr_ego: float = 0.002
+    """Learning rate of the ego rotation vector (rad) and translation (m), relative to lr = 1 units."""
+    lr_logit: float = 0.1
+    """Learning rate of the motion-probability logits."""
+    lr_decay_power: float = 0.9
+    """Polynomial decay of every learning rate to zero over ``iterations``."""
+    nn_every: int = 5
+    """Refresh nearest-neighbour correspondences every this many iterations."""
+    candidates_every: int = 50
+    """Refresh each box's candidate points every this many iterations."""
+    candidate_margin: float = 1.0
+    """Candidates are points within the box grown by this (m): covers the sigmoid tail and motion."""
+    max_candidates: int = 256
+    """At most this many candidate points per box (a deterministic random subset)."""
+    truncation: float = 0.5
+    """tau (m): distances are capped at this in the data terms."""
+    normal_weight: float = 0.2
+    """w_n: weight of the normal difference in the [xyz, normal] distance."""
+    point_to_point: float = 0.01
+    """Weight of the point-to-point part of the distance; the rest is point-to-plane along the
+    target normal. Point-to-plane does not reward sliding along flat surfaces (walls, car sides),
+    whose in-plane motion the scans cannot observe; 1.0 and a large value approach RSF's
+    point-to-point distance."""
+    eps_motion: float = 0.03
+    """epsilon (m): cost per point of declaring it moving (lidar 0.03, nuScenes 0.04)."""
+    w_heading: float = 1.0
+    """Heading term: a moving box's heading follows its x-y motion."""
+    w_yaw: float = 0.01
+    """Yaw term: penalty on squared per-box rotation angles (rad^2)."""
+    w_mass: float = 0.002
+    """Mass term: reward per point held by a moving box."""
+    w_dims: float = 0.05
+    """Dimension prior: L2 on log-size offsets from the anchor size."""
+    w_reverse: float = 0.0
+    """Reverse (target-to-warped) NN term; 0 switches it off."""
+    reverse_points: int = 4096
+    """Target points (deterministic subsample) in the reverse term."""
+    alpha: float = 8.0
+    """Membership sigmoid slope (1/m): the final or fixed value."""
+    alpha_start: float = 2.0
+    """Starting slope for the ``anneal`` rule."""
+    alpha_rule: str = "fixed"
+    """fixed | anneal | paper | official (see the module docstring)."""
+    initial_logit: float = -2.0
+    """Initial motion logit of grid anchors (P = 0.12)."""
+    seed_logit: float = 1.0
+    """Initial motion logit of residual seeds (P = 0.73)."""
+    early_stop_window: int = 40
+    """Stop when the loss improved by less than ``early_stop_tol`` (relative) over this window."""
+    early_stop_tol: float = 2e-4
+    """Relative improvement below which the optimisation stops."""
+
+    def __post_init__(self) -> None:
+        if self.alpha_rule not in ALPHA_RULES:
+            raise ValueError(f"alpha_rule must be one of {ALPHA_RULES}, got {self.alpha_rule!r}")
+        if self.iterations < 0 or self.nn_every < 1 or self.candidates_every < 1:
+            raise ValueError("iterations must be >= 0 and the refresh intervals >= 1")
+
+
+@dataclass
+class OptimizeResult:
+    """Raw optimiser output (numpy, float64 transforms)."""
+
+    ego_T: np.ndarray
+    boxes: np.ndarray
+    motion: np.ndarray
+    motion_prob: np.ndarray
+    loss_history: np.ndarray
+    terms: dict[str, float]
+    iterations: int
+    alpha: float
+
+
+def _robust(sq: "torch.Tensor", tau: float) -> "torch.Tensor":
+    """Distance from a squared distance, smooth at 0 and capped at tau (no gradient beyond)."""
+    import torch
+
+    return torch.clamp(torch.sqrt(sq + 1e-6), max=tau)
+
+
+def _pair_sq(a, b, na, nb, wn2, mix):
+    """Squared distance between matched rows (..., 3): point-to-plane along the target normal
+    ``nb``, plus ``mix`` times the point-to-point distance, plus ``wn2`` times the normal difference.
+    """
+    diff = a - b
+    along = (diff * nb).sum(-1)
+    return along * along + mix * (diff * diff).sum(-1) + wn2 * ((na - nb) ** 2).sum(-1)
+
+
+def optimize_motion(
+    src: np.ndarray,
+    src_normals: np.ndarray,
+    tgt: np.ndarray,
+    tgt_normals: np.ndarray,
+    *,
+    ego_T0: np.ndarray,
+    anchors: np.ndarray,
+    init_motion: np.ndarray | None = None,
+    init_logit: np.ndarray | None = None,
+    config: OptimizeConfig = OptimizeConfig(),
+    index: NNIndex | None = None,
+    on_step: Callable[[dict[str, Any]], None] | None = None,
+    step_every: int = 10,
+) -> OptimizeResult:
+    """Optimise everything for one pair.
+
+    src, src_normals: (n,3) float32 source points (non-ground, sampled) and unit normals, source
+    frame, z up. tgt, tgt_normals: (m,3) float32 target points and normals, target frame.
+    ego_T0: (4,4) initial ego transform (source -> target). anchors: (K,7) initial boxes in the
+    source frame. init_motion: (K,3) initial [yaw, tx, ty] per box (default zeros). init_logit:
+    (K,) initial motion logits (default ``config.initial_logit``). index: KD-tree over ``tgt``.
+    on_step: called every ``step_every`` iterations with a dict (iteration, loss, ego_T, boxes,
+    motion_prob, warped); not called (and nothing extra computed) when None.
+    """
+    import torch
+
+    n, K = len(src), len(anchors)
+    if n == 0 or len(tgt) == 0:
+        raise ValueError("optimisation needs non-empty source and target clouds")
+    index = index or NNIndex(tgt.astype(np.float64))
+    f32 = torch.float32
+    S = torch.as_tensor(np.ascontiguousarray(src), dtype=f32)  # (n, 3)
+    NS = torch.as_tensor(np.ascontiguousarray(src_normals), dtype=f32)
+    T = torch.as_tensor(np.ascontiguousarray(tgt), dtype=f32)  # (m, 3)
+    NT = torch.as_tensor(np.ascontiguousarray(tgt_normals), dtype=f32)
+    R0 = torch.as_tensor(ego_T0[:3, :3], dtype=f32)
+    t0 = torch.as_tensor(ego_T0[:3, 3], dtype=f32)
+    A = torch.as_tensor(anchors, dtype=f32).reshape(K, 7)
+    wn2 = config.normal_weight ** 2
+    mix = config.point_to_point
+    tau = config.truncation
+
+    # Parameters.
+    w_e = torch.zeros(3, dtype=f32, requires_grad=True)
+    t_e = torch.zeros(3, dtype=f32, requires_grad=True)
+    off = torch.zeros(K, 3, dtype=f32, requires_grad=True)
+    logsize = torch.zeros(K, 3, dtype=f32, requires_grad=True)
+    dyaw = torch.zeros(K, dtype=f32, requires_grad=True)
+    m0 = np.zeros((K, 3)) if init_motion is None else np.asarray(init_motion, dtype=np.float64).reshape(K, 3)
+    theta = torch.tensor(m0[:, 0], dtype=f32, requires_grad=True)
+    tk = torch.tensor(m0[:, 1:3], dtype=f32, requires_grad=True)
+    l0 = np.full(K, config.initial_logit) if init_logit is None else np.asarray(init_logit, dtype=np.float64)
+    logit = torch.tensor(l0, dtype=f32, requires_grad=True)
+    groups = [
+        {"params": [w_e, t_e], "lr": config.lr_ego},
+        {"params": [off, logsize, dyaw, tk], "lr": config.lr},
+        {"params": [theta], "lr": config.lr * 0.2},
+        {"params": [logit], "lr": config.lr_logit},
+    ]
+    opt = torch.optim.Adam(groups)
+    base_lr = [g["lr"] for g in groups]
+
+    def ego():
+        Re = so3_exp_torch(w_e) @ R0
+        return Re, t0 + t_e
+
+    def current_boxes():
+        return torch.cat([A[:, :3] + off, A[:, 3:6] * torch.exp(logsize), (A[:, 6] + dyaw)[:, None]], dim=1)
+
+    alpha = config.alpha_start if config.alpha_rule == "anneal" else config.alpha
+    var0 = None
+    cand = torch.zeros((K, 0), dtype=torch.long)
+    cand_valid = torch.zeros((K, 0), dtype=torch.bool)
+    cand_safe = cand
+    idx_bg = torch.zeros(n, dtype=torch.long)
+    idx_fg = cand
+    rev_tgt = None
+    if config.w_reverse > 0:
+        rng = np.random.default_rng(0)
+        sel = rng.choice(len(tgt), min(config.reverse_points, len(tgt)), replace=False)
+        rev_tgt = T[torch.as_tensor(np.sort(sel))]
+    rev_idx = None
+    rev_box = rev_slot = rev_pts = None
+    history: list[float] = []
+    terms: dict[str, float] = {}
+    it_done = 0
+
+    for it in range(config.iterations):
+        frac = it / max(config.iterations, 1)
+        for g, lr0 in zip(opt.param_groups, base_lr):
+            g["lr"] = lr0 * (1.0 - frac) ** config.lr_decay_power
+        if config.alpha_rule == "anneal":
+            alpha = config.alpha_start * (config.alpha / config.alpha_start) ** min(1.0, frac * 1.5)
+
+        Re, te = ego()
+        Se = S @ Re.T + te  # (n, 3)
+        Ne = NS @ Re.T
+        boxes = current_boxes()  # (K, 7)
+
+        if it % config.candidates_every == 0 and K:
+            c_np = box_candidates(src, boxes.detach().double().numpy(), margin=config.candidate_margin,
+                                  max_points=config.max_candidates)
+            cand = torch.as_tensor(c_np)
+            cand_valid = cand >= 0  # (K, P)
+            cand_safe = torch.where(cand_valid, cand, torch.zeros_like(cand))
+        if K:
+            w = soft_membership_sparse(S, boxes, alpha, cand)  # (K, P)
+            ce = boxes[:, :3] @ Re.T + te  # (K, 3) ego-moved box centres
+            Rz = yaw_rotation_torch(theta)  # (K, 3, 3)
+            shift = torch.cat([tk, torch.zeros(K, 1, dtype=f32)], dim=1)  # (K, 3)
+            Sc = Se[cand_safe]  # (K, P, 3)
+            Sb = torch.einsum("kij,kpj->kpi", Rz, Sc - ce[:, None]) + (ce + shift)[:, None]  # (K, P, 3)
+            Nb = torch.einsum("kij,kpj->kpi", Rz, Ne[cand_safe])  # (K, P, 3)
+
+        if it % config.nn_every == 0:
+            with torch.no_grad():
+                idx_bg = torch.as_tensor(index.query(Se.detach().numpy())[1])
+                if K and cand.numel():
+                    active = cand_valid & (w > 1e-3)
+                    idx_fg = idx_bg[cand_safe].clone()
+                    if bool(active.any()):
+                        q = Sb.detach()[active].numpy()
+                        idx_fg[active] = torch.as_tensor(index.query(q)[1])
+                if rev_tgt is not None:
+                    # Hard warp: each source point by its most likely explanation.
+                    hard = Se.detach().clone()
+                    rev_box = rev_slot = rev_pts = None
+                    if K and cand.numel():
+                        wp_d = (w.detach() * torch.sigmoid(logit.detach())[:, None]).masked_fill(~cand_valid, 0)
+                        best = torch.zeros(n, dtype=f32).index_reduce_(
+                            0, cand_safe.flatten(), wp_d.flatten(), "amax", include_self=True)
+                        is_best = (wp_d >= best[cand_safe]) & (wp_d > 0.5) & cand_valid
+                        kk, pp = torch.nonzero(is_best, as_tuple=True)
+                        rev_box, rev_slot, rev_pts = kk, pp, cand_safe[kk, pp]
+                        hard[rev_pts] = Sb.detach()[kk, pp]
+                    from scipy.spatial import cKDTree
+                    rev_idx = torch.as_tensor(cKDTree(hard.numpy()).query(rev_tgt.numpy())[1])
+
+        d_bg = _robust(_pair_sq(Se, T[idx_bg], Ne, NT[idx_bg], wn2, mix), tau)  # (n,)
+        P = torch.sigmoid(logit)  # (K,)
+        if K and cand.numel():
+            d_fg = _robust(_pair_sq(Sb, T[idx_fg], Nb, NT[idx_fg], wn2, mix), tau)  # (K, P)
+            wp = w * P[:, None]  # (K, P)
+            moving = torch.zeros(n, dtype=f32).index_add(0, cand_safe.flatten(), wp.flatten())
+            static = torch.clamp(1.0 - moving, min=0.0)
+            loss_fg = (wp * (d_fg + config.eps_motion)).sum() / n
+            loss_mass = -config.w_mass * wp.sum() / n
+        else:
+            static = torch.ones(n, dtype=f32)
+            loss_fg = loss_mass = torch.zeros((), dtype=f32)
+        loss_bg = (static * d_bg).sum() / n
+        if K:
+            yaw_t = boxes[:, 6] + torch.atan2(Re[1, 0], Re[0, 0])
+            cross = torch.cos(yaw_t) * tk[:, 1] - torch.sin(yaw_t) * tk[:, 0]
+            loss_head = config.w_heading * (P.detach() * cross ** 2 / ((tk ** 2).sum(1) + 0.04)).mean()
+            loss_yaw = config.w_yaw * (theta ** 2).mean()
+            loss_dims = config.w_dims * (logsize ** 2).sum(1).mean()
+        else:
+            loss_head = loss_yaw = loss_dims = torch.zeros((), dtype=f32)
+        loss = loss_bg + loss_fg + loss_mass + loss_head + loss_yaw + loss_dims
+        if rev_tgt is not None and rev_idx is not None:
+            hard = Se
+            if rev_pts is not None and len(rev_pts):
+                hard = Se.index_put((rev_pts,), Sb[rev_box, rev_slot])
+            loss_rev = config.w_reverse * _robust(((rev_tgt - hard[rev_idx]) ** 2).sum(-1), tau).mean()
+            loss = loss + loss_rev
+            terms["reverse"] = float(loss_rev)
+
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        value = float(loss.detach())
+        history.append(value)
+        it_done = it + 1
+
+        if it % config.nn_every == 0 and config.alpha_rule in ("paper", "official"):
+            var = float(d_bg.detach().var())
+            if var0 is None:
+                var0 = max(var, 1e-9)
+            if config.alpha_rule == "paper":
+                alpha = config.alpha * float(np.clip(math.sqrt(var / var0), 0.5, 2.0))
+            else:
+                alpha = float(np.clip(alpha * (1.02 if var < var0 else 0.95), config.alpha / 4, config.alpha * 4))
+
+        if on_step is not None and (it % step_every == 0 or it == config.iterations - 1):
+            with torch.no_grad():
+                on_step({
+                    "iteration": it, "loss": value,
+                    "ego_T": _to_T(ego()), "boxes": current_boxes().double().numpy(),
+                    "motion_prob": torch.sigmoid(logit).double().numpy(),
+                    "warped": Se.detach().numpy().copy(),
+                })
+
+        w_ = config.early_stop_window
+        if it > 2 * w_ and it % config.nn_every == config.nn_every - 1:
+            old, new = np.mean(history[-2 * w_:-w_]), np.mean(history[-w_:])
+            if old - new < config.early_stop_tol * abs(old):
+                break
+
+    with torch.no_grad():
+        terms.update({"bg": float(loss_bg), "fg": float(loss_fg), "mass": float(loss_mass),
+                      "heading": float(loss_head), "yaw": float(loss_yaw), "dims": float(loss_dims)})
+        motion = torch.stack([theta, tk[:, 0], tk[:, 1]], dim=1).double().numpy() if K else np.zeros((0, 3))
+        return OptimizeResult(
+            ego_T=_to_T(ego()), boxes=current_boxes().double().numpy() if K else np.zeros((0, 7)),
+            motion=motion, motion_prob=torch.sigmoid(logit).double().numpy(),
+            loss_history=np.asarray(history, dtype=np.float32), terms=terms, iterations=it_done,
+            alpha=float(alpha),
+        )
+
+
+def _to_T(Rt) -> np.ndarray:
+    R, t = Rt
+    out = np.eye(4)
+    out[:3, :3] = R.detach().double().numpy()
+    out[:3, 3] = t.detach().double().numpy()
+    U, _, Vt = np.linalg.svd(out[:3, :3])
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return out
+
+
+def config_dict(config: OptimizeConfig) -> dict:
+    """Plain-dict form of a config (for MotionFit.config and JSON)."""
+    return asdict(config)

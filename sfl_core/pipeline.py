@@ -1,0 +1,164 @@
+"""The one place that knows the order of the labelling steps.
+
+    pair -> preprocess -> initial ego -> anchors (+ residual seeds) -> optimise
+         -> keep boxes -> assign every row -> polish ego on static rows -> MotionFit
+
+``estimate(pair, config)`` runs them for one pair and returns a :class:`MotionFit` whose flow is
+defined for every row of the source file.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+from .labeller.anchors import grid_anchors, residual_seeds
+from .labeller.config import LabellerConfig, PolishConfig, resolve_labeller_config
+from .labeller.ego import estimate_ego
+from .labeller.fit import MotionFit
+from .labeller.flow import assign_points, box_transforms, rigid_flow, select_boxes
+from .labeller.optimize import optimize_motion
+from .ops.knn import NNIndex
+from .preprocess.pipeline import PreparedPair, preprocess
+from .types import ScanPair
+
+FIT_SOFTWARE = "sfl"
+
+
+def _ground_height(pair: ScanPair, prepared: PreparedPair) -> float:
+    """Height of the ground under the sensor (m), from the fitted ground rows near the origin."""
+    g = pair.pc1[prepared.ground1]
+    near = g[np.hypot(g[:, 0], g[:, 1]) < 15.0] if len(g) else g
+    if len(near) >= 20:
+        return float(np.median(near[:, 2]))
+    if len(prepared.pc1):
+        return float(np.percentile(prepared.pc1[:, 2], 2))
+    return 0.0
+
+
+def polish_ego(
+    ego_T: np.ndarray, pair: ScanPair, static1: np.ndarray, config: PolishConfig, *, ground2: np.ndarray
+) -> tuple[np.ndarray, dict]:
+    """Robust point-to-plane ICP of the static source rows onto the target, from ``ego_T``.
+
+    static1: (N,) bool rows of pc1 to use; ground2: (M,) bool fitted ground of pc2 (target rows
+    are restricted the same way: ground kept when ``config.with_ground``).
+    """
+    import open3d as o3d
+
+    def cloud(points, mask):
+        p = points[mask].astype(np.float64)
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+        return pc.voxel_down_sample(config.voxel)
+
+    lim = config.crop_limit
+    in2 = pair.valid2 & (np.abs(pair.pc2[:, 0]) < lim) & (np.abs(pair.pc2[:, 1]) < lim)
+    if not config.with_ground:
+        in2 &= ~ground2
+    src, tgt = cloud(pair.pc1, static1), cloud(pair.pc2, in2)
+    if len(src.points) < 50 or len(tgt.points) < 50:
+        return ego_T, {"skipped": "too few static points"}
+    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+    reg = o3d.pipelines.registration
+    T = ego_T.copy()
+    for dist in config.distances:
+        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
+        res = reg.registration_icp(src, tgt, dist, T, est, reg.ICPConvergenceCriteria(max_iteration=config.iterations))
+        T = np.array(res.transformation)
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    T[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    delta = np.linalg.inv(ego_T) @ T
+    return T, {"fitness": float(res.fitness), "shift_m": float(np.linalg.norm(delta[:3, 3]))}
+
+
+def estimate(
+    pair: ScanPair,
+    config: LabellerConfig | str = "argoverse2",
+    *,
+    on_step: Callable[[dict[str, Any]], None] | None = None,
+    step_every: int = 10,
+    prepared: PreparedPair | None = None,
+) -> MotionFit:
+    """Fit boxes and motions to ``pair`` and return the flow of every row of ``pair.pc1``.
+
+    pair: the two scans, lidar frame (z up), every row of their files.
+    config: a :class:`LabellerConfig` or a preset name (``kitti``, ``argoverse2``, ``nuscenes``, ``fast``).
+    on_step: optional observer, called every ``step_every`` optimiser iterations with the current
+    boxes, motion probabilities, ego transform and ego-warped sample (see ``optimize_motion``).
+    prepared: reuse an existing preprocessing of this pair (skips that step).
+    """
+    cfg = resolve_labeller_config(config)
+    timings: dict[str, float] = {}
+    t_all = time.perf_counter()
+
+    t = time.perf_counter()
+    prep = prepared if prepared is not None else preprocess(pair, cfg.preprocess)
+    index = NNIndex(prep.pc2.astype(np.float64))
+    timings["preprocess"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    ego0, ego_report = estimate_ego(prep.pc1, prep.pc2, config=cfg.ego, tgt_normals=prep.normals2, index=index)
+    timings["ego_init"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    ground_z = _ground_height(pair, prep)
+    anchors = grid_anchors(prep.pc1, cfg.anchors, ground_z=ground_z) if cfg.anchors.layout == "grid" else np.zeros((0, 7))
+    n_grid = len(anchors)
+    motion0 = np.zeros((n_grid, 3))
+    logits = np.full(n_grid, cfg.optimize.initial_logit)
+    n_seeds = 0
+    if cfg.seeds:
+        warped = prep.pc1 @ ego0[:3, :3].T + ego0[:3, 3]
+        sb, st, _ = residual_seeds(prep.pc1, warped, index, cfg.anchors, tgt_normals=prep.normals2,
+                                   tau=cfg.optimize.truncation, mix=cfg.optimize.point_to_point)
+        n_seeds = len(sb)
+        if n_seeds:
+            anchors = np.concatenate([anchors, sb])
+            motion0 = np.concatenate([motion0, np.column_stack([np.zeros(n_seeds), st])])
+            logits = np.concatenate([logits, np.full(n_seeds, cfg.optimize.seed_logit)])
+    timings["anchors"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    res = optimize_motion(
+        prep.pc1, prep.normals1, prep.pc2, prep.normals2, ego_T0=ego0, anchors=anchors,
+        init_motion=motion0, init_logit=logits, config=cfg.optimize, index=index,
+        on_step=on_step, step_every=step_every,
+    )
+    timings["optimize"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    ground1 = prep.ground1
+    lim = cfg.polish.crop_limit
+    finite = pair.valid1 & np.isfinite(pair.pc1).all(axis=1)
+    inside = finite & (np.abs(pair.pc1[:, 0]) < lim) & (np.abs(pair.pc1[:, 1]) < lim)
+    nonground = pair.pc1[inside & ~ground1]
+    kept, tight, counts = select_boxes(nonground, res.boxes, res.motion_prob, cfg.keep)
+    box_T = box_transforms(res.ego_T, res.boxes, res.motion)
+    point_box = assign_points(pair.pc1, finite, ground1, tight, kept, margin=cfg.keep.assign_margin)
+    timings["boxes_to_flow"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    ego_T = res.ego_T
+    polish_report: dict = {}
+    if cfg.polish.enabled:
+        static = inside & (point_box < 0)
+        if not cfg.polish.with_ground:
+            static &= ~ground1
+        ego_T, polish_report = polish_ego(res.ego_T, pair, static, cfg.polish, ground2=prep.ground2)
+    flow = rigid_flow(pair.pc1, finite, ego_T, box_T, point_box)
+    timings["polish_and_flow"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t_all
+
+    return MotionFit(
+        ego_T=ego_T, boxes=tight, box_T=box_T, motion_prob=res.motion_prob, kept=kept,
+        box_points=counts.astype(np.int64), point_box=point_box, flow=flow,
+        loss_history=res.loss_history, timings=timings, config=json.loads(json.dumps(cfg.to_dict())),
+        info={
+            "pair": pair.name, "n_grid_anchors": n_grid, "n_seeds": n_seeds, "iterations": res.iterations,
+            "alpha": res.alpha, "terms": res.terms, "ego_init": ego_report, "polish": polish_report,
+            "ground_z": ground_z, "preprocess_timings": dict(prep.timings), "software": FIT_SOFTWARE,
+        },
+    )
