@@ -8,7 +8,7 @@ DEVSTAMP := $(VENV)/.installed-dev
 .PHONY: run test install install-dev sysdeps browser-deps clean
 
 run: install
-	$(BIN)/sfl demo
+	$(BIN)/sfl demo $(DEMO_ARGS)
 
 test: install-dev
 	$(BIN)/python -m pytest

@@ -1,0 +1,74 @@
+"""``sfl estimate``: one pair in, one motion fit out (a thin client of ``sfl_core.estimate``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _with_overrides(preset: str, *, points, iters, seed):
+    from sfl_core.labeller.config import resolve_labeller_config
+
+    cfg = resolve_labeller_config(preset)
+    pre, opt = cfg.preprocess, cfg.optimize
+    if points is not None:
+        pre = dataclasses.replace(pre, n_points=points)
+    if seed is not None:
+        pre = dataclasses.replace(pre, seed=seed)
+    if iters is not None:
+        opt = dataclasses.replace(opt, iterations=iters)
+    return dataclasses.replace(cfg, preprocess=pre, optimize=opt)
+
+
+def fit_to_camera(fit):
+    """The same fit expressed in the camera frame (x right, y down, z forward).
+
+    Flow, transforms and box centres are converted; box sizes keep their meaning and yaw stays
+    the heading about the vertical (camera -y) axis, measured from the camera +z (forward) axis.
+    """
+    from sfl_core.frames import lidar_to_camera, transform_lidar_to_camera
+
+    boxes = fit.boxes.copy()
+    if len(boxes):
+        boxes[:, :3] = lidar_to_camera(boxes[:, :3])
+    box_T = np.stack([transform_lidar_to_camera(T) for T in fit.box_T]) if len(fit.box_T) else fit.box_T
+    info = dict(fit.info, frame="camera")
+    return dataclasses.replace(
+        fit, ego_T=transform_lidar_to_camera(fit.ego_T), boxes=boxes, box_T=box_T,
+        flow=lidar_to_camera(fit.flow), info=info,
+    )
+
+
+def run_estimate(*, source, target, pair, out, preset, frame, points, iters, seed, threads) -> str:
+    """Load, fit, save; return the one-line summary. Raises ValueError/FileNotFoundError on bad input."""
+    import torch
+
+    from sfl_core.io import load_pair, load_pair_from_scans
+    from sfl_core.labeller.fit import save_fit
+    from sfl_core.pipeline import estimate
+
+    torch.set_num_threads(threads)
+    cfg = _with_overrides(preset, points=points, iters=iters, seed=seed)
+    out = Path(out)
+    if out.suffix != ".npz":
+        raise ValueError(f"--out must end in .npz, got {out}")
+    if not out.parent.exists():
+        raise FileNotFoundError(f"{out.parent}: output folder does not exist")
+    t_load = time.perf_counter()
+    if pair is not None:
+        p = load_pair(pair, frame=frame if frame == "camera" else None)
+    else:
+        p = load_pair_from_scans(source, target, frame=frame)
+    t0 = time.perf_counter()
+    fit = estimate(p, cfg)
+    elapsed = time.perf_counter() - t0
+    fit = dataclasses.replace(fit, info=dict(fit.info, frame="lidar", load_s=t0 - t_load,
+                                             source=list(p.source)))
+    if frame == "camera":
+        fit = fit_to_camera(fit)
+    save_fit(out, fit)
+    return (f"{out}: {elapsed:.2f} s, {len(p.pc1)} source rows, {fit.n_kept} of {len(fit.boxes)} boxes kept, "
+            f"{int(fit.dynamic.sum())} dynamic rows, final loss {fit.final_loss:.4f}, preset {preset}")

@@ -1,0 +1,151 @@
+"""The sfl command line: fast help, the demo, inspect, errors, and the README documenting it all."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from app.cli import app
+
+ROOT = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+
+
+def _command_names() -> list[str]:
+    return [c.name or c.callback.__name__ for c in app.registered_commands]
+
+
+def test_light_commands_do_not_import_torch_or_open3d():
+    code = (
+        "import sys\n"
+        "from typer.testing import CliRunner\n"
+        "from app.cli import app\n"
+        "r = CliRunner()\n"
+        "for args in (['--help'], ['formats'], ['version'], ['demo', '--help'], ['inspect', '--help']):\n"
+        "    res = r.invoke(app, args)\n"
+        "    assert res.exit_code == 0, (args, res.output)\n"
+        "print(','.join(m for m in ('torch', 'open3d', 'scipy.spatial') if m in sys.modules) or 'none')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip() == "none"
+
+
+def test_demo_writes_pairs_with_ground_truth_and_is_idempotent(tmp_path):
+    from sfl_core.io import load_pair
+
+    out = tmp_path / "demo"
+    res = runner.invoke(app, ["demo", "--out", str(out), "--pairs", "2", "--preset", "tiny", "--seed", "7"])
+    assert res.exit_code == 0, res.output
+    assert "written" in res.output and "pair_001.npz" in res.output
+    pair = load_pair(out / "pair_000.npz")
+    assert pair.flow_kind == "gt" and pair.flow.shape == pair.pc1.shape
+    assert pair.dynamic.any() and pair.ground1.any() and pair.ego_T is not None
+    assert (out / "manifest.json").is_file()
+    before = (out / "pair_000.npz").stat().st_mtime_ns
+    res = runner.invoke(app, ["demo", "--out", str(out), "--pairs", "2", "--preset", "tiny", "--seed", "7"])
+    assert res.exit_code == 0 and "kept" in res.output and "written" not in res.output
+    assert (out / "pair_000.npz").stat().st_mtime_ns == before
+
+
+def test_demo_rejects_unknown_preset(tmp_path):
+    res = runner.invoke(app, ["demo", "--out", str(tmp_path), "--preset", "nope"])
+    assert res.exit_code == 2
+    assert "unknown scene preset 'nope'" in res.output
+
+
+def test_inspect_pair_and_scan(tmp_path):
+    from sfl_core.io import save_pair
+    from sfl_core.synthetic import simulate_pair
+
+    pair = simulate_pair("tiny", seed=1).pair
+    path = save_pair(tmp_path / "p.npz", pair)
+    res = runner.invoke(app, ["inspect", str(path)])
+    assert res.exit_code == 0, res.output
+    assert f"pc1 rows {len(pair.pc1)}" in res.output and "flow gt" in res.output
+    scan = tmp_path / "000001.bin"
+    pts = np.column_stack([pair.pc1, np.zeros(len(pair.pc1), np.float32)]).astype(np.float32)
+    pts.tofile(scan)
+    res = runner.invoke(app, ["inspect", str(scan)])
+    assert res.exit_code == 0 and f"rows {len(pts)}" in res.output
+
+
+def test_inspect_bad_input_names_the_file(tmp_path):
+    bad = tmp_path / "broken.bin"
+    bad.write_bytes(b"\x00" * 10)
+    res = runner.invoke(app, ["inspect", str(bad)])
+    assert res.exit_code == 2
+    assert "broken.bin" in res.output and "Traceback" not in res.output
+    res = runner.invoke(app, ["inspect", str(tmp_path / "missing.pcd")])
+    assert res.exit_code == 2 and "missing.pcd" in res.output
+    res = runner.invoke(app, ["inspect", str(tmp_path), "--frame", "sideways"])
+    assert res.exit_code == 2 and "--frame" in res.output
+
+
+def test_every_command_is_documented_in_the_readme():
+    readme = (ROOT / "README.md").read_text()
+    for name in _command_names():
+        assert f"### `sfl {name}" in readme, f"README lacks a section for `sfl {name}`"
+    for cmd in app.registered_commands:
+        assert cmd.callback.__doc__, f"command {cmd.name or cmd.callback.__name__} has no docstring"
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="make is not installed")
+def test_make_run_smoke(tmp_path):
+    if not (ROOT / ".venv" / "bin" / "sfl").exists():
+        pytest.skip("the project venv is not installed (make run would install it)")
+    out = tmp_path / "demo"
+    env = dict(os.environ, DEMO_ARGS=f"--out {out} --pairs 1 --preset tiny")
+    res = subprocess.run(["make", "-s", "run"], cwd=ROOT, capture_output=True, text=True, env=env, timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert (out / "pair_000.npz").is_file() and "demo data in" in res.stdout
+
+
+def _write_bins(tmp_path, pair):
+    paths = []
+    for name, pts in (("000010.bin", pair.pc1), ("000011.bin", pair.pc2)):
+        rec = np.column_stack([pts, np.zeros(len(pts), np.float32)]).astype(np.float32)
+        rec.tofile(tmp_path / name)
+        paths.append(tmp_path / name)
+    return paths
+
+
+def test_estimate_writes_a_flow_for_every_source_row(tmp_path):
+    from sfl_core.synthetic import simulate_pair
+
+    pair = simulate_pair("tiny", seed=2).pair
+    src, tgt = _write_bins(tmp_path, pair)
+    out = tmp_path / "fit.npz"
+    res = runner.invoke(app, ["estimate", str(src), str(tgt), "--out", str(out), "--preset", "fast", "--iters", "20"])
+    assert res.exit_code == 0, res.output
+    assert "boxes kept" in res.output and "final loss" in res.output
+    with np.load(out) as z:
+        assert z["flow"].shape == (len(pair.pc1), 3) and z["flow"].dtype == np.float32
+        assert z["point_box"].shape == (len(pair.pc1),) and z["dynamic"].dtype == np.bool_
+        assert z["ego_T"].shape == (4, 4) and z["box_T"].shape[1:] == (4, 4)
+        assert len(z["boxes"]) == len(z["motion_prob"]) == len(z["kept"])
+        # The ego motion is recovered to within a few centimetres on this scene.
+        np.testing.assert_allclose(z["ego_T"][:3, 3], pair.ego_T[:3, 3], atol=0.05)
+    assert out.with_suffix(".json").is_file()
+
+
+def test_estimate_bad_input(tmp_path):
+    from sfl_core.synthetic import simulate_pair
+
+    src, tgt = _write_bins(tmp_path, simulate_pair("tiny", seed=2).pair)
+    bad = tmp_path / "bad.bin"
+    bad.write_bytes(b"\x01" * 30)
+    res = runner.invoke(app, ["estimate", str(src), str(bad), "--out", str(tmp_path / "o.npz")])
+    assert res.exit_code == 2 and "bad.bin" in res.output and "Traceback" not in res.output
+    res = runner.invoke(app, ["estimate", str(src), str(tgt), "--out", str(tmp_path / "nowhere" / "o.npz")])
+    assert res.exit_code == 2 and "does not exist" in res.output
+    res = runner.invoke(app, ["estimate", str(src), "--out", str(tmp_path / "o.npz")])
+    assert res.exit_code == 2 and "SOURCE and TARGET" in res.output
+    res = runner.invoke(app, ["estimate", str(src), str(tgt), "--out", str(tmp_path / "o.npz"), "--preset", "moon"])
+    assert res.exit_code == 2 and "unknown labeller preset 'moon'" in res.output
