@@ -68,6 +68,66 @@ def main() -> None:
         print(f"{rel:<{width}}  {detect_scan_format(p):>10}  {scan.n_points:>8}  {scan.n_invalid:>6}  "
               f"{cold:>8.4f}  {med:>8.4f}")
     print(f"{len(files)} files, sum of medians {total:.3f} s")
+    print()
+    pair_and_sequence_times(args.data, args.repeats)
+
+
+PAIRS = (
+    "av2-api/7fab2350-7eaf-3b7e-a39d-6937a4c1bede",
+    "av2-api/derived/7fab2350_315966265259836000_pair.npz",
+    "icp-flow/demo.npz",
+    "kitti-odometry-00/derived/pair_000094_000095_egoflow.npz",
+    "kitti-odometry-00/derived/pair_000198_000199_egoflow.npz",
+    "ddf-loss",
+    "3dsflabelling/Argoverse_Scene_Flow_Example/315986786560354000",
+    "3dsflabelling/lidarKITTI_Scene_Flow_Example/00_pair_0",
+    "3dsflabelling/nuScenes_Scene_Flow_Example/n008-2018-08-30-15-31-50-0400__LIDAR_TOP__1535657659698499",
+)
+SEQUENCES = (
+    "kitti-odometry-00",
+    "av2-api/7fab2350-7eaf-3b7e-a39d-6937a4c1bede",
+    "kitti-raw-0002/derived",
+    "ouster-sdk/derived/OS-1-128_v2.3.0_1024x10_lb_n3_frames.npz",
+    "ouster-sdk/derived/osf_fw_3.2_10scans_frames.npz",
+    "veloview/derived/monterey-first-100-packets_frames.npz",
+    "veloview/derived/vlp-16-test-90deg-1-50-frames_frames.npz",
+)
+
+
+def pair_and_sequence_times(data: Path, repeats: int) -> None:
+    """Median load time of every real pair (adapters) and of every sequence (index + first frame)."""
+    from sfl_core.io import load_pair, load_sequence
+
+    rows = []
+    for rel in PAIRS:
+        path = data / rel
+        if not path.exists():
+            continue
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            pair = load_pair(path)
+            times.append(time.perf_counter() - t0)
+        rows.append(("pair", rel, f"{len(pair.pc1)}/{len(pair.pc2)} rows, flow {pair.flow_kind}", statistics.median(times)))
+    kw = {
+        "kitti-odometry-00": {"poses": data / "kitti-odometry-00/poses/KITTI_00_gt.txt",
+                              "calib": data / "kitti-odometry-00/derived/calib_Tr_velo_to_cam0_seq00.txt"},
+    }
+    for rel in SEQUENCES:
+        path = data / rel
+        if not path.exists():
+            continue
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            seq = load_sequence(path, **kw.get(rel, {}))
+            seq.load(0)
+            times.append(time.perf_counter() - t0)
+        rows.append(("sequence", rel, f"{len(seq)} frames, {len(seq.pairs())} pairs", statistics.median(times)))
+    width = max(len(r[1]) for r in rows) if rows else 10
+    print(f"{'kind':<9}{'path':<{width}}  {'median s':>8}  what")
+    for kind, rel, what, t in rows:
+        print(f"{kind:<9}{rel:<{width}}  {t:>8.4f}  {what}")
 
 
 if __name__ == "__main__":
