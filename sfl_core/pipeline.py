@@ -11,21 +11,36 @@ from __future__ import annotations
 
 import json
 import time
+from functools import partial
 from typing import Any, Callable
 
 import numpy as np
 
-from .labeller.anchors import grid_anchors, residual_seeds
+from .labeller.anchors import grid_anchors, residual_seeds, segments
 from .labeller.config import LabellerConfig, PolishConfig, resolve_labeller_config
+from .labeller.distance import plane_residual
 from .labeller.ego import estimate_ego
 from .labeller.fit import MotionFit
-from .labeller.flow import assign_points, box_transforms, rigid_flow, select_boxes
+from .labeller.flow import (
+    assign_points, box_transforms, complete_boxes, observed_motion, rigid_flow, select_boxes,
+)
 from .labeller.optimize import optimize_motion
+from .ops.boxes import bev_iou
 from .ops.knn import NNIndex
 from .preprocess.pipeline import PreparedPair, preprocess
 from .types import ScanPair
 
 FIT_SOFTWARE = "sfl"
+
+
+def overlap_share(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Bird's-eye-view intersection of boxes ``a (K,7)`` and ``b (S,7)`` as a share of the
+    smaller footprint of each pair, ``(K,S)`` in [0, 1]."""
+    iou = bev_iou(a, b)
+    area_a = (a[:, 3] * a[:, 4])[:, None]
+    area_b = (b[:, 3] * b[:, 4])[None, :]
+    inter = iou * (area_a + area_b) / (1.0 + iou)
+    return inter / np.minimum(area_a, area_b)
 
 
 def _ground_height(pair: ScanPair, prepared: PreparedPair) -> float:
@@ -111,13 +126,24 @@ def estimate(
     logits = np.full(n_grid, cfg.optimize.initial_logit)
     n_seeds = 0
     if cfg.seeds:
+        import open3d as o3d
+
         warped = prep.pc1 @ ego0[:3, :3].T + ego0[:3, 3]
-        sb, st, _ = residual_seeds(prep.pc1, warped, index, cfg.anchors, tgt_normals=prep.normals2,
-                                   tau=cfg.optimize.truncation, mix=cfg.optimize.point_to_point)
+        target_cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(prep.pc2.astype(np.float64)))
+        target_cloud.normals = o3d.utility.Vector3dVector(prep.normals2.astype(np.float64))
+        sb, sm, _ = residual_seeds(prep.pc1, warped, index, cfg.anchors, tgt_normals=prep.normals2,
+                                   tau=cfg.optimize.truncation, mix=cfg.optimize.point_to_point,
+                                   slack=cfg.optimize.tangential_slack, target_cloud=target_cloud, ego_T=ego0)
         n_seeds = len(sb)
+        if n_seeds and n_grid:
+            # A seed knows where an object is and how it moved; grid anchors over the same
+            # object would only compete with it for its points.
+            keep = ~(overlap_share(anchors, sb) > cfg.anchors.seed_overlap).any(axis=1)
+            anchors, motion0, logits = anchors[keep], motion0[keep], logits[keep]
+            n_grid = len(anchors)
         if n_seeds:
             anchors = np.concatenate([anchors, sb])
-            motion0 = np.concatenate([motion0, np.column_stack([np.zeros(n_seeds), st])])
+            motion0 = np.concatenate([motion0, sm])
             logits = np.concatenate([logits, np.full(n_seeds, cfg.optimize.seed_logit)])
     timings["anchors"] = time.perf_counter() - t
 
@@ -135,9 +161,23 @@ def estimate(
     finite = pair.valid1 & np.isfinite(pair.pc1).all(axis=1)
     inside = finite & (np.abs(pair.pc1[:, 0]) < lim) & (np.abs(pair.pc1[:, 1]) < lim)
     nonground = pair.pc1[inside & ~ground1]
-    kept, tight, counts = select_boxes(nonground, res.boxes, res.motion_prob, cfg.keep)
-    box_T = box_transforms(res.ego_T, res.boxes, res.motion)
-    point_box = assign_points(pair.pc1, finite, ground1, tight, kept, margin=cfg.keep.assign_margin)
+    box_T0 = box_transforms(res.ego_T, res.boxes, res.motion)
+    cost = partial(plane_residual, index=index, tgt_normals=prep.normals2, mix=cfg.optimize.point_to_point,
+                   tau=cfg.optimize.truncation, slack=cfg.optimize.tangential_slack)
+    observed = observed_motion(prep.pc1, prep.normals1, res.boxes, box_T0, res.ego_T, lambda q: cost(q),
+                               step=cfg.keep.observe_step, min_rise=cfg.keep.observe_rise,
+                               min_mean_rise=cfg.keep.observe_mean_rise)
+    kept, tight, counts = select_boxes(nonground, res.boxes, res.motion_prob, cfg.keep, observed=observed)
+    motion = res.motion.copy()
+    motion[:, 1:3] = observed
+    grown = complete_boxes(prep.pc1, segments(prep.pc1, eps=cfg.anchors.segment_eps), res.boxes, kept,
+                           min_share=cfg.keep.complete_share, max_size=cfg.keep.max_size)
+    if kept.any():
+        _, retight, _ = select_boxes(nonground, grown, res.motion_prob, cfg.keep, observed=observed)
+        tight[kept] = retight[kept]
+    box_T = box_transforms(res.ego_T, res.boxes, motion)
+    point_box = assign_points(pair.pc1, finite, ground1, tight, kept, margin=cfg.keep.assign_margin,
+                              ground_reach=cfg.keep.ground_reach)
     timings["boxes_to_flow"] = time.perf_counter() - t
 
     t = time.perf_counter()

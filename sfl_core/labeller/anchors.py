@@ -23,6 +23,8 @@ import numpy as np
 
 from ..ops.boxes import box_point_pairs, points_in_boxes
 from ..ops.knn import NNIndex
+from ..ops.so3 import yaw_rotation
+from .distance import plane_residual
 
 
 @dataclass(frozen=True)
@@ -59,10 +61,15 @@ class AnchorConfig:
     """Translation search half-width (m) for a seed's initial motion (20 m/s at 10 Hz)."""
     seed_min_gain: float = 0.03
     """A seed is kept only if its best motion lowers the truncated NN cost by this much (m)."""
+    seed_overlap: float = 0.3
+    """Grid anchors covering more than this share of a seed's footprint (or the seed more than
+    this share of theirs) are dropped in favour of the seed."""
     max_seeds: int = 40
     """At most this many seeds (the largest clusters first)."""
-    seed_grow: float = 0.6
-    """A residual cluster's box is grown by this (m) to take in the rest of its object."""
+    segment_eps: float = 0.6
+    """Points closer than this (m) belong to one connected piece (object) of the cloud."""
+    seed_object_radius: float = 4.0
+    """A seed takes the points of its pieces within this distance (m) of its residual cluster."""
 
 
 def grid_anchors(points: np.ndarray, config: AnchorConfig, *, ground_z: float) -> np.ndarray:
@@ -118,22 +125,9 @@ def _oriented_box(pts: np.ndarray, pad: float) -> np.ndarray:
     return np.array([*centre, *size, yaw])
 
 
-def plane_residual(
-    pts: np.ndarray, index: NNIndex, tgt_normals: np.ndarray, *, mix: float, tau: float
-) -> np.ndarray:
-    """Truncated mostly point-to-plane NN distance of ``pts (P,3)`` to the target, ``(P,)``.
-
-    Same distance as the optimiser's data term (without the normal part): the neighbour in xyz,
-    then ``sqrt((n . d)^2 + mix |d|^2)`` capped at ``tau``.
-    """
-    _, idx = index.query(pts.astype(np.float64))
-    d = pts - index.target[idx, :3]
-    along = (d * tgt_normals[idx]).sum(1)
-    return np.minimum(np.sqrt(along * along + mix * (d * d).sum(1)), tau)
-
-
 def _search_translation(
-    pts: np.ndarray, index: NNIndex, tgt_normals: np.ndarray, half_width: float, tau: float, mix: float
+    pts: np.ndarray, index: NNIndex, tgt_normals: np.ndarray, half_width: float, tau: float, mix: float,
+    slack: float,
 ) -> tuple[np.ndarray, float]:
     """Best x-y translation of ``pts (P,3)`` (already ego-warped) onto the target; coarse to fine."""
     best_t, best = np.zeros(2), np.inf
@@ -143,13 +137,78 @@ def _search_translation(
         grid = np.stack(np.meshgrid(offs, offs, indexing="ij"), -1).reshape(-1, 2) + centre  # (G, 2)
         moved = pts[None, :, :].repeat(len(grid), 0)
         moved[:, :, :2] += grid[:, None, :]
-        cost = plane_residual(moved.reshape(-1, 3), index, tgt_normals, mix=mix, tau=tau)
+        cost = plane_residual(moved.reshape(-1, 3), index, tgt_normals, mix=mix, tau=tau, slack=slack)
         cost = cost.reshape(len(grid), -1).mean(axis=1)
         i = int(np.argmin(cost))
         if cost[i] < best:
             best, best_t = float(cost[i]), grid[i]
         centre = best_t
     return best_t, best
+
+
+def segments(points: np.ndarray, *, eps: float, min_points: int = 3) -> np.ndarray:
+    """Connected pieces of a cloud: DBSCAN labels (-1 = noise) of ``points (n,3)`` in 3-D."""
+    import open3d as o3d
+
+    if len(points) == 0:
+        return np.zeros((0,), dtype=np.int64)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    return np.asarray(pcd.cluster_dbscan(eps=eps, min_points=min_points), dtype=np.int64)
+
+
+def fit_rectangle(points: np.ndarray, *, pad: float, min_size=(1.0, 0.8, 1.0), step_deg: float = 2.0) -> np.ndarray:
+    """Bird's-eye-view rectangle that hugs ``points (P,3)``, as a box ``(7,)``.
+
+    A LiDAR sees one or two faces of a vehicle (an L in top view), whose smallest-area rectangle
+    is ambiguous (the hypotenuse fits as tightly as the legs) and whose principal axis is the
+    diagonal. So headings over a quarter turn are scored by closeness: the sum over points of
+    ``1 / max(distance to the nearest rectangle side, 0.05)``; the best one lies along the faces.
+    The long side is the heading; extents are padded by ``pad`` and raised to ``min_size``.
+    """
+    xy = points[:, :2].astype(np.float64)
+    angles = np.radians(np.arange(0.0, 90.0, step_deg))
+    c, s = np.cos(angles), np.sin(angles)
+    u = xy[:, :1] * c + xy[:, 1:] * s  # (P, A)
+    v = -xy[:, :1] * s + xy[:, 1:] * c
+    du = np.minimum(u - u.min(0), u.max(0) - u)
+    dv = np.minimum(v - v.min(0), v.max(0) - v)
+    closeness = (1.0 / np.maximum(np.minimum(du, dv), 0.05)).sum(0)
+    a = int(np.argmax(closeness))
+    yaw = float(angles[a])
+    lo = np.array([u[:, a].min(), v[:, a].min(), points[:, 2].min()]) - pad
+    hi = np.array([u[:, a].max(), v[:, a].max(), points[:, 2].max()]) + pad
+    if hi[1] - lo[1] > hi[0] - lo[0]:
+        # Turn a quarter so the long side is the heading: u' = v, v' = -u.
+        yaw += np.pi / 2
+        lo, hi = np.array([lo[1], -hi[0], lo[2]]), np.array([hi[1], -lo[0], hi[2]])
+    size = hi - lo
+    mid = 0.5 * (lo + hi)
+    size = np.maximum(size, min_size)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    centre = np.array([mid[0] * cy - mid[1] * sy, mid[0] * sy + mid[1] * cy, mid[2]])
+    return np.array([*centre, *size, (yaw + np.pi) % (2 * np.pi) - np.pi])
+
+
+def _refine_icp(pts: np.ndarray, target_cloud, centre: np.ndarray, t0: np.ndarray, iterations: int = 20):
+    """Point-to-plane ICP of ``pts (P,3)`` (ego-warped) from the x-y translation ``t0``.
+
+    Returns the motion ``[yaw, tx, ty]`` about ``centre`` (the ego-moved box centre): the ICP
+    transform's yaw and the x-y translation that, with that yaw about ``centre``, reproduces it.
+    """
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
+    T = np.eye(4)
+    T[:2, 3] = t0
+    for dist in (0.5, 0.25, 0.1):
+        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
+        T = np.array(reg.registration_icp(src, target_cloud, dist, T, est,
+                                          reg.ICPConvergenceCriteria(max_iteration=iterations)).transformation)
+    yaw = float(np.arctan2(T[1, 0], T[0, 0]))
+    R = yaw_rotation(yaw)
+    t = (T[:3, :3] @ centre + T[:3, 3]) - R @ centre
+    return np.array([yaw, t[0], t[1]])
 
 
 def residual_seeds(
@@ -161,46 +220,83 @@ def residual_seeds(
     tgt_normals: np.ndarray,
     tau: float,
     mix: float,
-    max_points_per_seed: int = 96,
+    slack: float = 0.4,
+    max_points_per_seed: int = 128,
+    target_cloud=None,
+    ego_T: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Seed boxes on clusters the ego motion does not explain, with their initial motion.
+    """Seed boxes on objects the ego motion does not explain, with their initial motion.
+
+    Residual points (distance after the ego warp above ``config.seed_residual``) are clustered;
+    each cluster is grown to the connected piece of the cloud it sits on, within
+    ``config.seed_object_radius`` of the cluster (the side of a car moving along itself has no
+    residual under point-to-plane distances, only its ends do, yet the whole car moves), boxed
+    by the smallest-area rectangle, and given the x-y translation that best explains it.
 
     points: (n,3) source points (non-ground), source frame. warped: (n,3) the same points moved
     by the current ego transform. index: KD-tree over the target points; tgt_normals: their
-    normals. tau: distance truncation (m); mix: point-to-point share (see :func:`plane_residual`).
-    Returns ``boxes (S,7)`` in the source frame, ``translations (S,2)`` (x-y motion of each seed
-    after the ego warp, target frame) and ``gains (S,)`` (cost decrease, m), largest clusters first.
+    normals. tau: distance truncation (m); mix, slack: see :func:`plane_residual`.
+    target_cloud: an open3d point cloud of the target with normals, for the per-seed ICP that
+    refines the searched translation (coupled x-y and yaw); None skips the refinement.
+    ego_T: (4,4) the ego transform that produced ``warped`` (to move box centres).
+    Returns ``boxes (S,7)`` in the source frame, ``motions (S,3)`` ([yaw, tx, ty] of each seed
+    after the ego warp, about its ego-moved centre, target frame) and ``gains (S,)`` (cost
+    decrease, m), largest clusters first.
     """
-    d = plane_residual(warped, index, tgt_normals, mix=mix, tau=tau)
+    d = plane_residual(warped, index, tgt_normals, mix=mix, tau=tau, slack=slack)
     hi = np.flatnonzero(d > config.seed_residual)
-    empty = (np.zeros((0, 7)), np.zeros((0, 2)), np.zeros((0,)))
+    empty = (np.zeros((0, 7)), np.zeros((0, 3)), np.zeros((0,)))
     if len(hi) < config.seed_min_points:
         return empty
     labels = _cluster(points[hi, :2], config.seed_cluster_eps, config.seed_min_points)
     ids, counts = np.unique(labels[labels >= 0], return_counts=True)
     order = np.argsort(-counts)
     ids = ids[order][counts[order] >= config.seed_min_points][: config.max_seeds * 2]
+    if len(ids) == 0:
+        return empty
+    seg = segments(points, eps=config.segment_eps)
     rng = np.random.default_rng(0)
+    taken = np.zeros(len(points), bool)
     boxes, trans, gains = [], [], []
     for cid in ids:
         members = hi[labels == cid]
-        # Grow the residual cluster to the object it sits on: every point within the padded box
-        # around it, then box those points (front and back faces included, which are what pin
-        # down a motion along the object's length).
-        grown = _oriented_box(points[members], pad=config.seed_grow)
-        inside = np.flatnonzero(points_in_boxes(points.astype(np.float64), grown[None]) == 0)
+        if taken[members].mean() > 0.5:
+            continue
+        centre = points[members, :2].mean(axis=0)
+        near = np.hypot(*(points[:, :2] - centre).T) < config.seed_object_radius
+        pieces = np.unique(seg[members][seg[members] >= 0])
+        inside = np.flatnonzero(near & np.isin(seg, pieces)) if len(pieces) else members
+        inside = np.union1d(inside, members)
         if len(inside) < config.seed_min_points:
             continue
-        box = _oriented_box(points[inside], pad=0.15)
-        if len(inside) < config.seed_min_points:
-            continue
+        box = fit_rectangle(points[inside], pad=0.15)
         sel = inside if len(inside) <= max_points_per_seed else rng.choice(inside, max_points_per_seed, replace=False)
-        base = float(d[sel].mean())
-        t, cost = _search_translation(warped[sel].astype(np.float64), index, tgt_normals, config.seed_search, tau, mix)
+        # The evidence of motion is on the residual points; the rest of the object (faces that
+        # slide along themselves) costs the same whatever the motion, so the gain is measured on
+        # the residual points, the search on the whole object.
+        ev = members if len(members) <= max_points_per_seed else rng.choice(members, max_points_per_seed, replace=False)
+        both = np.union1d(ev, sel)
+        t, _ = _search_translation(warped[both].astype(np.float64), index, tgt_normals, config.seed_search, tau, mix, slack)
+        motion = np.array([0.0, t[0], t[1]])
+        centre = box[:3] if ego_T is None else ego_T[:3, :3] @ box[:3] + ego_T[:3, 3]
+
+        def cost_of(m):
+            R = yaw_rotation(m[0])
+            moved = (warped[ev] - centre) @ R.T + centre + np.array([m[1], m[2], 0.0])
+            return float(plane_residual(moved, index, tgt_normals, mix=mix, tau=tau, slack=slack).mean())
+
+        cost = cost_of(motion)
+        if target_cloud is not None and ego_T is not None:
+            refined = _refine_icp(warped[inside], target_cloud, centre, t)
+            c2 = cost_of(refined)
+            if c2 < cost:
+                motion, cost = refined, c2
+        base = float(d[ev].mean())
         if base - cost < config.seed_min_gain:
             continue
+        taken[inside] = True
         boxes.append(box)
-        trans.append(t)
+        trans.append(motion)
         gains.append(base - cost)
         if len(boxes) >= config.max_seeds:
             break

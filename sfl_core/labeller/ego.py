@@ -2,9 +2,11 @@
 
 Plain ICP from the identity is not safe: on an already ego-compensated pair it drifts off the
 identity, pulled by moving objects, and on scenes where many points move it locks onto them. So
-the initialiser scores candidate transforms by a truncated nearest-neighbour distance
-(``mean(min(d, tau))``: points with no correspondence, such as movers or newly seen surfaces, cost
-a constant and cannot pull) and keeps the best of:
+the initialiser scores candidate transforms by the labeller's truncated distance (mostly
+point-to-plane, see :mod:`sfl_core.labeller.distance`: points with no correspondence, such as
+movers or newly seen surfaces, cost a constant and cannot pull; and sliding along a wall, which
+a LiDAR's ring pattern makes look like a better point-to-point match than staying, earns
+nothing) and keeps the best of:
 
 - the identity (no motion) and a coarse search over forward/sideways translations and yaw (the
   motion of a vehicle between two scans 0.1 s apart), scored on a subsample;
@@ -22,6 +24,7 @@ import numpy as np
 
 from ..ops.knn import NNIndex
 from ..ops.so3 import make_transform, yaw_rotation
+from .distance import plane_residual
 
 
 @dataclass(frozen=True)
@@ -69,10 +72,23 @@ def coarse_candidates(config: EgoInitConfig) -> np.ndarray:
     return np.stack(out)
 
 
-def robust_score(T: np.ndarray, src: np.ndarray, index: NNIndex, tau: float) -> float:
-    """mean(min(NN distance of T @ src to the target, tau)); lower is better."""
-    d, _ = index.query(_apply(T, src).astype(np.float64), distance_upper_bound=tau)
-    return float(np.minimum(d, tau).mean())
+def area_weights(src: np.ndarray) -> np.ndarray:
+    """Per-point weights proportional to the surface area a point stands for, ``(n,)``, mean 1.
+
+    A spinning LiDAR's point density falls with the square of the range, so a plain mean over
+    points is dominated by whatever is near the sensor, often vehicles driving alongside. The
+    static world is most of the scene by area, not by point count; weighting by range^2
+    (clipped to 2-40 m) scores hypotheses per unit of surface.
+    """
+    r2 = np.clip(np.einsum("ij,ij->i", src[:, :2], src[:, :2]), 4.0, 1600.0)
+    return r2 / r2.mean()
+
+
+def robust_score(T: np.ndarray, src: np.ndarray, index: NNIndex, tgt_normals: np.ndarray, tau: float) -> float:
+    """Area-weighted mean truncated distance (:func:`~sfl_core.labeller.distance.plane_residual`)
+    of T @ src to the target; lower is better."""
+    d = plane_residual(_apply(T, src), index, tgt_normals, mix=0.01, tau=tau)
+    return float((d * area_weights(src)).mean())
 
 
 def estimate_ego(
@@ -97,22 +113,23 @@ def estimate_ego(
         raise ValueError(f"too few points to estimate the ego motion ({len(src)} source, {len(tgt)} target)")
     tau = config.score_truncation
     index = index or NNIndex(tgt.astype(np.float64))
+    if tgt_normals is None:
+        from ..preprocess.normals import estimate_normals
+
+        tgt_normals = estimate_normals(tgt, knn=config.normals_knn)
     rng = np.random.default_rng(0)
     sub = src if len(src) <= config.score_points else src[rng.choice(len(src), config.score_points, replace=False)]
 
     cands = coarse_candidates(config)
     moved = np.einsum("cij,nj->cni", cands[:, :3, :3], sub) + cands[:, None, :3, 3]  # (C, n, 3)
-    d, _ = index.query(moved.reshape(-1, 3), distance_upper_bound=tau)
-    scores = np.minimum(d, tau).reshape(len(cands), -1).mean(axis=1)
+    d = plane_residual(moved.reshape(-1, 3), index, tgt_normals, mix=0.01, tau=tau)
+    scores = (d.reshape(len(cands), -1) * area_weights(sub)).mean(axis=1)
     best_coarse = int(np.argmin(scores))
     report = {"identity": float(scores[0]), "coarse": float(scores[best_coarse])}
 
     ps = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src.astype(np.float64)))
     pt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt.astype(np.float64)))
-    if tgt_normals is not None:
-        pt.normals = o3d.utility.Vector3dVector(tgt_normals.astype(np.float64))
-    else:
-        pt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(config.normals_knn))
+    pt.normals = o3d.utility.Vector3dVector(tgt_normals.astype(np.float64))
     reg = o3d.pipelines.registration
     criteria = reg.ICPConvergenceCriteria(max_iteration=config.icp_iterations)
 
@@ -128,7 +145,7 @@ def estimate_ego(
 
     best_name, best_T, best_score = "", np.eye(4), np.inf
     for name, T in hypotheses:
-        s = robust_score(T, src, index, tau)
+        s = robust_score(T, src, index, tgt_normals, tau)
         report[f"{name}_full"] = s
         if s < best_score:
             best_name, best_T, best_score = name, T, s

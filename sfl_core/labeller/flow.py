@@ -11,6 +11,7 @@ get NaN flow. Because every motion is rigid the flow is defined for all rows, no
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -30,8 +31,26 @@ class KeepConfig:
     """Bird's-eye-view IoU above which the less probable of two kept boxes is dropped."""
     assign_margin: float = 0.1
     """Kept boxes are grown by this (m) when assigning points, after tightening."""
+    ground_reach: float = 0.3
+    """Ground-labelled rows up to this far (m) below a kept box's bottom move with the box."""
+    tighten_margin: float = 0.3
+    """Candidate boxes are tightened over the points within this distance (m) of them."""
+    complete_share: float = 0.3
+    """A connected piece of the cloud joins a kept box when this share of it lies in the box."""
+    max_size: tuple[float, float, float] = (12.0, 3.5, 4.5)
+    """A completed box may not exceed this (l, w, h) in metres (the size of a bus)."""
     min_size: float = 0.3
     """Tightened boxes keep at least this extent (m) on each axis."""
+    observe_step: float = 0.3
+    """Probe distance (m) of the observability test (see :func:`observed_motion`)."""
+    observe_rise: float = 1.5
+    """Summed distance rise (m over the box's sampled points) that makes a direction observable:
+    e.g. 15 points each fitting 0.1 m worse."""
+    observe_mean_rise: float = 0.05
+    """... or this mean rise per point (m)."""
+    min_observed_motion: float = 0.1
+    """A kept box must move at least this far (m, x-y, relative to the ego motion) along its
+    observable directions; boxes whose motion lies only along unobservable directions stay static."""
 
 
 def box_transforms(ego_T: np.ndarray, boxes: np.ndarray, motion: np.ndarray) -> np.ndarray:
@@ -49,14 +68,114 @@ def box_transforms(ego_T: np.ndarray, boxes: np.ndarray, motion: np.ndarray) -> 
     return local @ ego_T if K else local
 
 
+def observed_motion(
+    points: np.ndarray,
+    normals: np.ndarray,
+    boxes: np.ndarray,
+    box_T: np.ndarray,
+    ego_T: np.ndarray,
+    cost: Callable[[np.ndarray], np.ndarray],
+    *,
+    step: float,
+    min_rise: float,
+    min_mean_rise: float = np.inf,
+    max_points: int = 256,
+) -> np.ndarray:
+    """Each box's x-y motion restricted to the directions the scans can observe, ``(K,2)``.
+
+    The motion of a box is observable along a direction when moving its points a little that way
+    (``step`` metres, both senses) makes them fit the target clearly worse: the summed ``cost``
+    over its points rises by at least ``min_rise`` metres, or by ``min_mean_rise`` per point
+    (far objects have few points, each of them telling). A wall, or a car seen only from the
+    side, slides along itself for free except where its ends show: the test measures exactly
+    that, ends and all. The directions tested are the principal directions of the points'
+    normals in x-y (across and along a face); the motion relative to the ego (target frame) keeps
+    only its components along observable directions, the rest is a guess and is dropped. Boxes
+    with fewer than 5 points get zero motion.
+
+    points, normals: (n,3) sampled source points and their unit normals. boxes: (K,7) source frame. box_T: (K,4,4) composed
+    transforms; ego_T: (4,4). cost: maps moved points (P,3) (target frame) to distances (P,).
+    """
+    K = len(boxes)
+    out = np.zeros((K, 2))
+    pb = points_in_boxes(points.astype(np.float64), boxes)
+    rng = np.random.default_rng(0)
+    for k in np.unique(pb[pb >= 0]):
+        rows = np.flatnonzero(pb == k)
+        if len(rows) < 5:
+            continue
+        if len(rows) > max_points:
+            rows = rng.choice(rows, max_points, replace=False)
+        T = box_T[k]
+        moved = points[rows].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        base = float(cost(moved).sum())
+        # Relative motion of the box centre in the target frame.
+        c = boxes[k, :3]
+        rel = (T[:3, :3] @ c + T[:3, 3]) - (ego_T[:3, :3] @ c + ego_T[:3, 3])
+        n = normals[rows, :2].astype(np.float64) @ ego_T[:2, :2].T
+        _, axes = np.linalg.eigh(n.T @ n)  # columns: principal directions of the normals, x-y
+        for u in axes.T:
+            shift = np.array([u[0], u[1], 0.0]) * step
+            rise = min(float(cost(moved + shift).sum()), float(cost(moved - shift).sum())) - base
+            if rise >= min_rise or rise >= min_mean_rise * len(rows):
+                out[k] += u * float(u @ rel[:2])
+    return out
+
+
+def complete_boxes(
+    points: np.ndarray, segment: np.ndarray, boxes: np.ndarray, kept: np.ndarray, *,
+    min_share: float, max_size: tuple[float, float, float], margin: float = 0.3,
+) -> np.ndarray:
+    """Grow each kept box over the connected pieces of the cloud it mostly holds, ``(K,7)``.
+
+    A box fitted on motion evidence covers the faces that show the motion (a car's rear face),
+    not the faces that slide along themselves (its sides), yet the whole object moves. Every
+    piece (``segment`` label, -1 = none) with at least ``min_share`` of its points inside the box
+    (grown by ``margin``) is merged in, unless the result would exceed ``max_size`` (l, w, h),
+    which keeps walls and hedges out. The heading is kept; centre and extents are refitted.
+
+    points: (n,3) sampled source points; segment: (n,) int labels. boxes: (K,7); kept: (K,) bool.
+    """
+    out = boxes.copy()
+    if not kept.any():
+        return out
+    lab = segment
+    ids, totals = np.unique(lab[lab >= 0], return_counts=True)
+    total = dict(zip(ids.tolist(), totals.tolist()))
+    for k in np.flatnonzero(kept):
+        b = boxes[k]
+        inside = points_in_boxes(points.astype(np.float64), b[None], margin=margin) == 0
+        take = inside.copy()
+        segs, counts = np.unique(lab[inside & (lab >= 0)], return_counts=True)
+        for sid, cnt in zip(segs.tolist(), counts.tolist()):
+            if cnt >= min_share * total[sid]:
+                take |= lab == sid
+        if take.sum() == inside.sum():
+            continue
+        c, s_ = np.cos(b[6]), np.sin(b[6])
+        d = points[take].astype(np.float64) - b[:3]
+        q = np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1], d[:, 2]], 1)
+        lo, hi = q.min(0), q.max(0)
+        size = hi - lo
+        if np.any(size > np.asarray(max_size)):
+            continue
+        mid = 0.5 * (lo + hi)
+        out[k, :3] = b[:3] + np.array([c * mid[0] - s_ * mid[1], s_ * mid[0] + c * mid[1], mid[2]])
+        out[k, 3:6] = np.maximum(size, b[3:6] * 0 + 0.3)
+    return out
+
+
 def select_boxes(
-    points: np.ndarray, boxes: np.ndarray, motion_prob: np.ndarray, config: KeepConfig
+    points: np.ndarray, boxes: np.ndarray, motion_prob: np.ndarray, config: KeepConfig,
+    *, observed: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Decide which boxes are kept; return ``(kept (K,) bool, tightened boxes (K,7), counts (K,))``.
 
     points: (N,3) finite non-ground source points at full resolution, source frame.
-    Counts are the points inside each (untightened) box; tightening uses the points each box
-    holds when points go to the nearest box centre.
+    observed: optional (K,2) output of :func:`observed_motion`; boxes whose observed motion is
+    shorter than ``config.min_observed_motion`` are not kept.
+    Counts are the points inside each (untightened) box, each point going to the nearest box
+    centre.
     """
     K = len(boxes)
     if K == 0:
@@ -64,10 +183,18 @@ def select_boxes(
     pb = points_in_boxes(points.astype(np.float64), boxes)
     counts = np.bincount(pb[pb >= 0], minlength=K)
     cand = (motion_prob > config.keep_threshold) & (counts >= config.min_points)
+    if observed is not None:
+        cand &= np.linalg.norm(observed, axis=1) >= config.min_observed_motion
     tight = tighten_boxes(points.astype(np.float64), pb, boxes, min_size=config.min_size)
     kept = np.zeros(K, bool)
     idx = np.flatnonzero(cand)
     if len(idx):
+        # Candidates are tightened among themselves (other boxes do not compete for points),
+        # over the points within ``tighten_margin`` of them, so that a box fitted on a sample
+        # takes in the full-resolution points along its faces.
+        pts = points.astype(np.float64)
+        local = points_in_boxes(pts, boxes[idx], margin=config.tighten_margin)
+        tight[idx] = tighten_boxes(pts, local, boxes[idx], min_size=config.min_size)
         keep = bev_nms(tight[idx], motion_prob[idx], config.nms_iou)
         kept[idx[keep]] = True
     return kept, tight, counts
@@ -75,15 +202,28 @@ def select_boxes(
 
 def assign_points(
     points: np.ndarray, valid: np.ndarray, ground: np.ndarray, boxes: np.ndarray, kept: np.ndarray,
-    *, margin: float,
+    *, margin: float, ground_reach: float = 0.0,
 ) -> np.ndarray:
-    """Kept box index for every row (-1 = ego only). points (N,3), valid/ground (N,) bool."""
+    """Kept box index for every row (-1 = ego only). points (N,3), valid/ground (N,) bool.
+
+    Non-ground rows inside a kept box (grown by ``margin``) take that box. Ground rows take it
+    only within ``ground_reach`` (m) below the box's bottom, which is where a ground fit's
+    tolerance band puts a vehicle's lowest points (bumpers, tyres); the road itself under a
+    vehicle is hidden from the sensor, so little true ground lies there.
+    """
     out = np.full(len(points), -1, dtype=np.int64)
     kidx = np.flatnonzero(kept)
-    rows = np.flatnonzero(valid & ~ground)
-    if len(kidx) == 0 or len(rows) == 0:
+    if len(kidx) == 0:
         return out
-    local = points_in_boxes(points[rows].astype(np.float64), boxes[kidx], margin=margin)
+    reach = boxes[kidx].copy()
+    reach[:, 2] -= ground_reach / 2
+    reach[:, 5] += ground_reach
+    rows = np.flatnonzero(valid)
+    if len(rows) == 0:
+        return out
+    local = points_in_boxes(points[rows].astype(np.float64), reach, margin=margin)
+    inside = points_in_boxes(points[rows].astype(np.float64), boxes[kidx], margin=margin)
+    local = np.where(ground[rows], local, inside)
     hit = local >= 0
     out[rows[hit]] = kidx[local[hit]]
     return out

@@ -95,6 +95,10 @@ class OptimizeConfig:
     target normal. Point-to-plane does not reward sliding along flat surfaces (walls, car sides),
     whose in-plane motion the scans cannot observe; 1.0 and a large value approach RSF's
     point-to-point distance."""
+    tangential_slack: float = 0.4
+    """Tangential offset (m) to the matched neighbour that costs nothing: about the spacing of
+    scan lines on a surface. Beyond it the offset counts in full, so a point cannot be explained
+    by a far-away neighbour's tangent plane."""
     eps_motion: float = 0.03
     """epsilon (m): cost per point of declaring it moving (lidar 0.03, nuScenes 0.04)."""
     w_heading: float = 1.0
@@ -113,6 +117,14 @@ class OptimizeConfig:
     """Membership sigmoid slope (1/m): the final or fixed value."""
     alpha_start: float = 2.0
     """Starting slope for the ``anneal`` rule."""
+    motion_solver: str = "gauss-newton"
+    """How per-box motions are updated: "gauss-newton" (a damped Gauss-Newton step on each box's
+    yaw and shift at every correspondence refresh, ICP-like, while Adam updates everything else)
+    or "adam" (plain gradient steps, as RSF)."""
+    gn_damping: float = 0.1
+    """Levenberg-Marquardt damping of the Gauss-Newton motion steps (relative to the diagonal)."""
+    gn_truncation: float = 0.3
+    """Point-to-plane residual (m) beyond which a pair is not a correspondence in the step."""
     alpha_rule: str = "fixed"
     """fixed | anneal | paper | official (see the module docstring)."""
     initial_logit: float = -2.0
@@ -125,6 +137,8 @@ class OptimizeConfig:
     """Relative improvement below which the optimisation stops."""
 
     def __post_init__(self) -> None:
+        if self.motion_solver not in ("gauss-newton", "adam"):
+            raise ValueError(f"motion_solver must be 'gauss-newton' or 'adam', got {self.motion_solver!r}")
         if self.alpha_rule not in ALPHA_RULES:
             raise ValueError(f"alpha_rule must be one of {ALPHA_RULES}, got {self.alpha_rule!r}")
         if self.iterations < 0 or self.nn_every < 1 or self.candidates_every < 1:
@@ -152,13 +166,52 @@ def _robust(sq: "torch.Tensor", tau: float) -> "torch.Tensor":
     return torch.clamp(torch.sqrt(sq + 1e-6), max=tau)
 
 
-def _pair_sq(a, b, na, nb, wn2, mix):
-    """Squared distance between matched rows (..., 3): point-to-plane along the target normal
-    ``nb``, plus ``mix`` times the point-to-point distance, plus ``wn2`` times the normal difference.
+def _pair_sq(a, b, na, nb, wn2, mix, slack):
+    """Squared distance between matched rows (..., 3).
+
+    Point-to-plane along the target normal ``nb``; the tangential offset to the neighbour counts
+    only beyond ``slack`` (m), so sliding along a surface is free but landing next to it is not;
+    plus ``mix`` times the full point-to-point distance and ``wn2`` times the normal difference.
     """
+    import torch
+
     diff = a - b
     along = (diff * nb).sum(-1)
-    return along * along + mix * (diff * diff).sum(-1) + wn2 * ((na - nb) ** 2).sum(-1)
+    full = (diff * diff).sum(-1)
+    tangential = torch.sqrt(torch.clamp(full - along * along, min=0.0) + 1e-9)
+    beyond = torch.clamp(tangential - slack, min=0.0)
+    return along * along + beyond * beyond + mix * full + wn2 * ((na - nb) ** 2).sum(-1)
+
+
+def _gauss_newton_motion(y, q, nq, centre, weight, *, damping: float, trunc: float, slack: float):
+    """One damped Gauss-Newton step on every box's motion (yaw, tx, ty), ``(K, 3)``.
+
+    Minimises the weighted point-to-plane residuals ``nq . (y - q)`` of each box's warped
+    candidate points ``y (K,P,3)`` against their matched target points ``q`` and normals ``nq``,
+    linearised in a yaw about the box's current centre ``centre (K,3)`` and an x-y shift.
+    ``weight (K,P)`` is the soft membership; pairs with a residual above ``trunc`` or a
+    tangential offset beyond ``slack + trunc`` get no weight (they are not correspondences).
+    Levenberg-Marquardt damping keeps directions the points cannot see (sliding along a face)
+    from moving: their step is near zero rather than noise.
+    """
+    import torch
+
+    diff = y - q  # (K, P, 3)
+    r = (nq * diff).sum(-1)  # (K, P)
+    tang = torch.sqrt(torch.clamp((diff * diff).sum(-1) - r * r, min=0.0))
+    wgt = weight * ((r.abs() < trunc) & (tang < slack + trunc))
+    d = y - centre[:, None]  # (K, P, 3)
+    a = torch.stack([nq[..., 1] * d[..., 0] - nq[..., 0] * d[..., 1], nq[..., 0], nq[..., 1]], dim=-1)  # (K, P, 3)
+    H = torch.einsum("kp,kpi,kpj->kij", wgt, a, a)  # (K, 3, 3)
+    g = torch.einsum("kp,kpi,kp->ki", wgt, a, r)  # (K, 3)
+    mass = wgt.sum(-1)  # (K,)
+    diag = torch.diagonal(H, dim1=-2, dim2=-1)
+    Hd = H + torch.diag_embed(damping * diag + 1e-3 * mass[:, None] + 1e-6)
+    step = -torch.linalg.solve(Hd, g[..., None])[..., 0]  # (K, 3)
+    step = step * (mass > 5.0)[:, None]
+    step[:, 0] = step[:, 0].clamp(-0.05, 0.05)
+    step[:, 1:] = step[:, 1:].clamp(-0.5, 0.5)
+    return step
 
 
 def optimize_motion(
@@ -202,6 +255,7 @@ def optimize_motion(
     A = torch.as_tensor(anchors, dtype=f32).reshape(K, 7)
     wn2 = config.normal_weight ** 2
     mix = config.point_to_point
+    slack = config.tangential_slack
     tau = config.truncation
 
     # Parameters.
@@ -217,10 +271,11 @@ def optimize_motion(
     logit = torch.tensor(l0, dtype=f32, requires_grad=True)
     groups = [
         {"params": [w_e, t_e], "lr": config.lr_ego},
-        {"params": [off, logsize, dyaw, tk], "lr": config.lr},
-        {"params": [theta], "lr": config.lr * 0.2},
+        {"params": [off, logsize, dyaw], "lr": config.lr},
         {"params": [logit], "lr": config.lr_logit},
     ]
+    if config.motion_solver == "adam":
+        groups += [{"params": [tk], "lr": config.lr}, {"params": [theta], "lr": config.lr * 0.2}]
     opt = torch.optim.Adam(groups)
     base_lr = [g["lr"] for g in groups]
 
@@ -248,6 +303,8 @@ def optimize_motion(
     history: list[float] = []
     terms: dict[str, float] = {}
     it_done = 0
+    zero = torch.zeros((), dtype=f32)
+    loss_bg = loss_fg = loss_mass = loss_head = loss_yaw = loss_dims = zero
 
     for it in range(config.iterations):
         frac = it / max(config.iterations, 1)
@@ -261,7 +318,8 @@ def optimize_motion(
         Ne = NS @ Re.T
         boxes = current_boxes()  # (K, 7)
 
-        if it % config.candidates_every == 0 and K:
+        new_candidates = it % config.candidates_every == 0
+        if new_candidates and K:
             c_np = box_candidates(src, boxes.detach().double().numpy(), margin=config.candidate_margin,
                                   max_points=config.max_candidates)
             cand = torch.as_tensor(c_np)
@@ -276,7 +334,7 @@ def optimize_motion(
             Sb = torch.einsum("kij,kpj->kpi", Rz, Sc - ce[:, None]) + (ce + shift)[:, None]  # (K, P, 3)
             Nb = torch.einsum("kij,kpj->kpi", Rz, Ne[cand_safe])  # (K, P, 3)
 
-        if it % config.nn_every == 0:
+        if it % config.nn_every == 0 or new_candidates:
             with torch.no_grad():
                 idx_bg = torch.as_tensor(index.query(Se.detach().numpy())[1])
                 if K and cand.numel():
@@ -285,6 +343,21 @@ def optimize_motion(
                     if bool(active.any()):
                         q = Sb.detach()[active].numpy()
                         idx_fg[active] = torch.as_tensor(index.query(q)[1])
+                    if config.motion_solver == "gauss-newton":
+                        step = _gauss_newton_motion(
+                            Sb.detach(), T[idx_fg], NT[idx_fg], (ce + shift).detach(),
+                            (w.detach() * cand_valid), damping=config.gn_damping, trunc=config.gn_truncation,
+                            slack=slack,
+                        )  # (K, 3)
+                        theta.add_(step[:, 0])
+                        tk.add_(step[:, 1:3])
+        if K and (it % config.nn_every == 0 or new_candidates) and config.motion_solver == "gauss-newton":
+            Rz = yaw_rotation_torch(theta)
+            shift = torch.cat([tk, torch.zeros(K, 1, dtype=f32)], dim=1)
+            Sb = torch.einsum("kij,kpj->kpi", Rz, Sc - ce[:, None]) + (ce + shift)[:, None]
+            Nb = torch.einsum("kij,kpj->kpi", Rz, Ne[cand_safe])
+        with torch.no_grad():
+            if it % config.nn_every == 0 or new_candidates:
                 if rev_tgt is not None:
                     # Hard warp: each source point by its most likely explanation.
                     hard = Se.detach().clone()
@@ -300,10 +373,10 @@ def optimize_motion(
                     from scipy.spatial import cKDTree
                     rev_idx = torch.as_tensor(cKDTree(hard.numpy()).query(rev_tgt.numpy())[1])
 
-        d_bg = _robust(_pair_sq(Se, T[idx_bg], Ne, NT[idx_bg], wn2, mix), tau)  # (n,)
+        d_bg = _robust(_pair_sq(Se, T[idx_bg], Ne, NT[idx_bg], wn2, mix, slack), tau)  # (n,)
         P = torch.sigmoid(logit)  # (K,)
         if K and cand.numel():
-            d_fg = _robust(_pair_sq(Sb, T[idx_fg], Nb, NT[idx_fg], wn2, mix), tau)  # (K, P)
+            d_fg = _robust(_pair_sq(Sb, T[idx_fg], Nb, NT[idx_fg], wn2, mix, slack), tau)  # (K, P)
             wp = w * P[:, None]  # (K, P)
             moving = torch.zeros(n, dtype=f32).index_add(0, cand_safe.flatten(), wp.flatten())
             static = torch.clamp(1.0 - moving, min=0.0)
@@ -314,9 +387,12 @@ def optimize_motion(
             loss_fg = loss_mass = torch.zeros((), dtype=f32)
         loss_bg = (static * d_bg).sum() / n
         if K:
-            yaw_t = boxes[:, 6] + torch.atan2(Re[1, 0], Re[0, 0])
-            cross = torch.cos(yaw_t) * tk[:, 1] - torch.sin(yaw_t) * tk[:, 0]
-            loss_head = config.w_heading * (P.detach() * cross ** 2 / ((tk ** 2).sum(1) + 0.04)).mean()
+            # The heading follows the motion, not the other way round: the motion is what the
+            # data constrains, a heading fitted to one visible face is often off by 90 degrees.
+            yaw_t = boxes[:, 6] + torch.atan2(Re[1, 0], Re[0, 0]).detach()
+            t_d = tk.detach()
+            cross = torch.cos(yaw_t) * t_d[:, 1] - torch.sin(yaw_t) * t_d[:, 0]
+            loss_head = config.w_heading * (P.detach() * cross ** 2 / ((t_d ** 2).sum(1) + 0.04)).mean()
             loss_yaw = config.w_yaw * (theta ** 2).mean()
             loss_dims = config.w_dims * (logsize ** 2).sum(1).mean()
         else:
