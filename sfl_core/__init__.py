@@ -8,6 +8,10 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from .augment import AUGMENT_PRESETS as AUGMENT_PRESETS
+from .augment import AugmentConfig as AugmentConfig
+from .augment import augment as augment
+from .augment import generate_labels as generate_labels
 from .errors import ScanFormatError as ScanFormatError
 from .errors import SequenceError as SequenceError
 from .frames import camera_to_lidar as camera_to_lidar
@@ -26,6 +30,7 @@ from .preprocess import PREPROCESS_PRESETS as PREPROCESS_PRESETS
 from .preprocess import PreparedPair as PreparedPair
 from .preprocess import PreprocessConfig as PreprocessConfig
 from .preprocess import preprocess as preprocess
+from .quality import label_quality as label_quality
 from .synthetic import SCENE_PRESETS as SCENE_PRESETS
 from .synthetic import simulate_pair as simulate_pair
 from .types import Scan as Scan
@@ -52,6 +57,7 @@ def __getattr__(name: str):
 
 
 __all__ = [
+    "AUGMENT_PRESETS", "AugmentConfig", "augment", "generate_labels", "label_quality",
     "LABELLER_PRESETS", "LabellerConfig", "MotionFit", "PREPROCESS_PRESETS", "PreparedPair",
     "PreprocessConfig", "SCENE_PRESETS", "Scan", "ScanFormatError", "ScanPair", "SequenceError",
     "camera_to_lidar", "consecutive_pairs", "estimate", "evaluation_mask", "lidar_to_camera",

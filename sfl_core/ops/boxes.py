@@ -36,7 +36,6 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .so3 import yaw_rotation
 
@@ -154,6 +153,8 @@ def _pairs(
     if finite_rows.size == 0 or usable.size == 0:
         return empty, empty, np.zeros(0)
     fpts = pts[finite_rows]
+    from scipy.spatial import cKDTree  # imported here: scipy.spatial takes 0.25 s to import
+
     tree = cKDTree(fpts)
     # The slack keeps points exactly on a corner, which the tree may exclude by rounding.
     radius = np.linalg.norm(half, axis=1) * (1 + 1e-9) + 1e-9

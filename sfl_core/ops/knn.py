@@ -21,7 +21,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 if TYPE_CHECKING:
     import torch
@@ -56,6 +55,8 @@ class NNIndex:
         #: Columns per point (3 or 6).
         self.dim = int(self.target.shape[1])
         #: The underlying scipy tree (built over float64 copies of ``target``).
+        from scipy.spatial import cKDTree  # imported here: scipy.spatial takes 0.25 s to import
+
         self.tree = cKDTree(self.target, leafsize=leafsize)
 
     def __repr__(self) -> str:

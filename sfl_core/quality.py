@@ -1,0 +1,141 @@
+"""How well a motion fit explains the real second scan: the one label-quality definition.
+
+For every finite, non-ground source row, warp it with the fit (``pc1 + fit.flow``, target frame)
+and take ``d = min(nearest-neighbour distance to the real target scan, cap)`` with a KD-tree
+(``cap`` = 1 m). Then
+
+- ``quality`` = mean of ``d`` over those rows, metres, lower is better;
+- ``outlier_share`` = fraction of those rows with ``d > outlier_m`` (0.3 m);
+- the same two per box, on the rows the fit moves with that box (``fit.point_box == k``); NaN for
+  boxes with no such rows.
+
+The store, the CLI and the review queue all use :func:`label_quality`, so pairs are ranked for a
+human look by the same numbers everywhere.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .labeller.fit import MotionFit
+
+DEFAULT_CAP_M = 1.0
+DEFAULT_OUTLIER_M = 0.3
+
+
+@dataclass(frozen=True, eq=False)
+class QualityReport:
+    """Label quality of one fit against its real target scan (see the module docstring).
+
+    quality: mean capped NN distance (m) over the scored rows, NaN when none are scored.
+    outlier_share: fraction of scored rows farther than ``outlier_m``, NaN when none.
+    n_points: number of scored rows (finite, non-ground source rows).
+    box_quality / box_outlier_share: (K,) float64, the same per box on its scored rows (NaN = none).
+    box_points: (K,) int64 scored rows per box.
+    n_boxes: K; n_kept: boxes the fit keeps; cap_m / outlier_m: the two distances used.
+    """
+
+    quality: float
+    outlier_share: float
+    n_points: int
+    box_quality: np.ndarray
+    box_outlier_share: np.ndarray
+    box_points: np.ndarray
+    n_boxes: int
+    n_kept: int
+    cap_m: float
+    outlier_m: float
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict: floats and lists, NaN written as None."""
+
+        def clean(x: float):
+            return None if not math.isfinite(x) else float(x)
+
+        return {
+            "quality": clean(self.quality), "outlier_share": clean(self.outlier_share),
+            "n_points": int(self.n_points),
+            "box_quality": [clean(v) for v in self.box_quality.tolist()],
+            "box_outlier_share": [clean(v) for v in self.box_outlier_share.tolist()],
+            "box_points": [int(v) for v in self.box_points.tolist()],
+            "n_boxes": int(self.n_boxes), "n_kept": int(self.n_kept),
+            "cap_m": float(self.cap_m), "outlier_m": float(self.outlier_m),
+        }
+
+
+def _points(name: str, arr) -> np.ndarray:
+    a = np.asarray(arr)
+    if a.ndim != 2 or a.shape[1] != 3 or not np.issubdtype(a.dtype, np.floating):
+        raise ValueError(f"{name} must be a float (N, 3) array, got {a.dtype} {a.shape}")
+    return a
+
+
+def label_quality(
+    source_points: np.ndarray,
+    fit: MotionFit,
+    target_points: np.ndarray,
+    *,
+    ground: np.ndarray | None = None,
+    cap_m: float = DEFAULT_CAP_M,
+    outlier_m: float = DEFAULT_OUTLIER_M,
+    workers: int = 1,
+) -> QualityReport:
+    """Score ``fit`` against the real target scan (module docstring).
+
+    source_points: (N,3) float, every row of the source file, source frame (N = len(fit.flow)).
+    target_points: (M,3) float, the real target scan, its own frame; non-finite rows are ignored
+        (a target with no finite row scores every source row at ``cap_m``).
+    ground: (N,) bool or None, source ground rows (excluded from every figure).
+    cap_m: distances are clipped to this (m); outlier_m: a row farther than this is an outlier.
+    workers: threads for the KD-tree query (-1 = all cores).
+    """
+    from scipy.spatial import cKDTree
+
+    src = _points("source_points", source_points)
+    tgt = _points("target_points", target_points)
+    n = fit.flow.shape[0]
+    if src.shape[0] != n:
+        raise ValueError(f"source_points has {src.shape[0]} rows but the fit has {n}; they must be the same scan")
+    if ground is not None:
+        ground = np.asarray(ground)
+        if ground.shape != (n,) or ground.dtype != np.bool_:
+            raise ValueError(f"ground must be a ({n},) bool array, got {ground.dtype} {ground.shape}")
+    if not (math.isfinite(cap_m) and cap_m > 0):
+        raise ValueError(f"cap_m must be a positive distance, got {cap_m}")
+    if not (math.isfinite(outlier_m) and 0 <= outlier_m):
+        raise ValueError(f"outlier_m must be a non-negative distance, got {outlier_m}")
+
+    warped = src.astype(np.float64) + fit.flow.astype(np.float64)
+    scored = np.isfinite(warped).all(axis=1)
+    if ground is not None:
+        scored &= ~ground
+    rows = np.flatnonzero(scored)
+    tgt = tgt[np.isfinite(tgt).all(axis=1)].astype(np.float64)
+
+    if len(tgt) == 0 or len(rows) == 0:
+        d = np.full(len(rows), cap_m)
+    else:
+        d, _ = cKDTree(tgt).query(warped[rows], k=1, distance_upper_bound=cap_m, workers=workers)
+        d = np.minimum(d, cap_m)  # misses beyond the bound come back as inf
+
+    K = fit.boxes.shape[0]
+    out = d > outlier_m
+    pb = fit.point_box[rows]
+    inbox = pb >= 0
+    counts = np.bincount(pb[inbox], minlength=K)[:K].astype(np.int64)
+    sums = np.bincount(pb[inbox], weights=d[inbox], minlength=K)[:K]
+    outs = np.bincount(pb[inbox], weights=out[inbox].astype(np.float64), minlength=K)[:K]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        box_quality = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+        box_outliers = np.where(counts > 0, outs / np.maximum(counts, 1), np.nan)
+    has = len(rows) > 0
+    return QualityReport(
+        quality=float(d.mean()) if has else float("nan"),
+        outlier_share=float(out.mean()) if has else float("nan"),
+        n_points=int(len(rows)), box_quality=box_quality, box_outlier_share=box_outliers,
+        box_points=counts, n_boxes=int(K), n_kept=int(fit.kept.sum()), cap_m=float(cap_m),
+        outlier_m=float(outlier_m),
+    )
