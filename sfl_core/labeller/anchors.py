@@ -220,7 +220,7 @@ def residual_seeds(
     tgt_normals: np.ndarray,
     tau: float,
     mix: float,
-    slack: float = 0.4,
+    slack: float = 0.2,
     max_points_per_seed: int = 128,
     target_cloud=None,
     ego_T: np.ndarray | None = None,
@@ -287,7 +287,8 @@ def residual_seeds(
 
         cost = cost_of(motion)
         if target_cloud is not None and ego_T is not None:
-            refined = _refine_icp(warped[inside], target_cloud, centre, t)
+            icp_rows = inside if len(inside) <= 4 * max_points_per_seed else rng.choice(inside, 4 * max_points_per_seed, replace=False)
+            refined = _refine_icp(warped[icp_rows], target_cloud, centre, t)
             c2 = cost_of(refined)
             if c2 < cost:
                 motion, cost = refined, c2

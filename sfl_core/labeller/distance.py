@@ -13,7 +13,7 @@ from ..ops.knn import NNIndex
 
 
 def plane_residual(
-    pts: np.ndarray, index: NNIndex, tgt_normals: np.ndarray, *, mix: float, tau: float, slack: float = 0.4
+    pts: np.ndarray, index: NNIndex, tgt_normals: np.ndarray, *, mix: float, tau: float, slack: float = 0.2
 ) -> np.ndarray:
     """Truncated NN distance of ``pts (P,3)`` to the target, ``(P,)``, as in the optimiser.
 

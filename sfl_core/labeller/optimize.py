@@ -95,7 +95,7 @@ class OptimizeConfig:
     target normal. Point-to-plane does not reward sliding along flat surfaces (walls, car sides),
     whose in-plane motion the scans cannot observe; 1.0 and a large value approach RSF's
     point-to-point distance."""
-    tangential_slack: float = 0.4
+    tangential_slack: float = 0.2
     """Tangential offset (m) to the matched neighbour that costs nothing: about the spacing of
     scan lines on a surface. Beyond it the offset counts in full, so a point cannot be explained
     by a far-away neighbour's tangent plane."""
