@@ -192,12 +192,20 @@ def estimate(
     timings["polish_and_flow"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_all
 
+    # The fit keeps every non-empty optimised box (kept or not: the threshold J of the
+    # augmentation and the review sliders re-decide from P_M); empty ones are dropped.
+    keep = (counts > 0) | kept
+    remap = np.full(len(keep) + 1, -1, dtype=np.int64)
+    remap[np.flatnonzero(keep)] = np.arange(int(keep.sum()))
+    point_box = remap[point_box]  # -1 maps to the last slot, which stays -1
+
     return MotionFit(
-        ego_T=ego_T, boxes=tight, box_T=box_T, motion_prob=res.motion_prob, kept=kept,
-        box_points=counts.astype(np.int64), point_box=point_box, flow=flow,
+        ego_T=ego_T, boxes=tight[keep], box_T=box_T[keep], motion_prob=res.motion_prob[keep], kept=kept[keep],
+        box_points=counts[keep].astype(np.int64), point_box=point_box, flow=flow,
         loss_history=res.loss_history, timings=timings, config=json.loads(json.dumps(cfg.to_dict())),
         info={
-            "pair": pair.name, "n_grid_anchors": n_grid, "n_seeds": n_seeds, "iterations": res.iterations,
+            "pair": pair.name, "n_grid_anchors": n_grid, "n_seeds": n_seeds, "n_empty_dropped": int((~keep).sum()),
+            "iterations": res.iterations,
             "alpha": res.alpha, "terms": res.terms, "ego_init": ego_report, "polish": polish_report,
             "ground_z": ground_z, "preprocess_timings": dict(prep.timings), "software": FIT_SOFTWARE,
         },

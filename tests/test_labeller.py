@@ -162,3 +162,34 @@ def test_every_preset_runs_tiny(tiny, preset):
     fit = estimate(tiny.pair, small)
     assert fit.flow.shape == tiny.pair.pc1.shape and fit.info["iterations"] <= 12
     assert LabellerConfig.from_dict(small.to_dict()) == small
+
+
+def test_fit_keeps_only_non_empty_boxes(tiny_fit):
+    assert (tiny_fit.box_points > 0).all() or tiny_fit.kept[tiny_fit.box_points == 0].all()
+    assert tiny_fit.point_box.max() < len(tiny_fit.boxes)
+
+
+def test_moving_vehicles_are_found_and_their_motion_recovered():
+    import torch
+
+    from sfl_core.metrics import evaluation_mask
+    from sfl_core.pipeline import estimate
+
+    torch.set_num_threads(1)
+    sim = simulate_pair("benchmark", seed=5)
+    fit = estimate(sim.pair, "kitti")
+    mask = evaluation_mask(sim.pair.pc1, ground=sim.pair.ground1)
+    recovered = 0
+    for k in np.flatnonzero(sim.moving & np.isin(sim.object_classes, (1, 3))):
+        rows = mask & (sim.pair.instances == sim.instance_ids[k])
+        if rows.sum() < 30:
+            continue
+        inside = fit.point_box[rows]
+        if (inside >= 0).mean() < 0.7:
+            continue
+        err = np.linalg.norm(fit.flow[rows] - sim.pair.flow[rows], axis=1).mean()
+        recovered += int(err < 0.10)
+    assert recovered >= 2
+    # Static points are not moved by spurious boxes.
+    static = mask & ~sim.pair.dynamic
+    assert np.linalg.norm(fit.flow[static] - sim.pair.flow[static], axis=1).mean() < 0.01
