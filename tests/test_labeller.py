@@ -193,3 +193,31 @@ def test_moving_vehicles_are_found_and_their_motion_recovered():
     # Static points are not moved by spurious boxes.
     static = mask & ~sim.pair.dynamic
     assert np.linalg.norm(fit.flow[static] - sim.pair.flow[static], axis=1).mean() < 0.01
+
+
+@pytest.mark.parametrize("change", [
+    {"alpha_rule": "anneal"}, {"alpha_rule": "paper"}, {"alpha_rule": "official"},
+    {"w_reverse": 0.5}, {"motion_solver": "adam"},
+])
+def test_documented_switches_run(tiny, change):
+    import torch
+
+    from sfl_core.labeller.config import LABELLER_PRESETS
+    from sfl_core.pipeline import estimate
+
+    torch.set_num_threads(1)
+    cfg = LABELLER_PRESETS["fast"]
+    cfg = dataclasses.replace(cfg, optimize=dataclasses.replace(cfg.optimize, iterations=15, **change))
+    fit = estimate(tiny.pair, cfg)
+    assert np.isfinite(fit.loss_history).all() and np.isfinite(fit.flow[tiny.pair.valid1]).all()
+    if "w_reverse" in change:
+        assert fit.info["terms"]["reverse"] > 0
+
+
+def test_optimize_config_rejects_bad_switches():
+    from sfl_core.labeller.optimize import OptimizeConfig
+
+    with pytest.raises(ValueError, match="alpha_rule"):
+        OptimizeConfig(alpha_rule="sideways")
+    with pytest.raises(ValueError, match="motion_solver"):
+        OptimizeConfig(motion_solver="newton")

@@ -364,8 +364,8 @@ def optimize_motion(
                     rev_box = rev_slot = rev_pts = None
                     if K and cand.numel():
                         wp_d = (w.detach() * torch.sigmoid(logit.detach())[:, None]).masked_fill(~cand_valid, 0)
-                        best = torch.zeros(n, dtype=f32).index_reduce_(
-                            0, cand_safe.flatten(), wp_d.flatten(), "amax", include_self=True)
+                        best = torch.zeros(n, dtype=f32).scatter_reduce_(
+                            0, cand_safe.flatten(), wp_d.flatten(), reduce="amax", include_self=True)
                         is_best = (wp_d >= best[cand_safe]) & (wp_d > 0.5) & cand_valid
                         kk, pp = torch.nonzero(is_best, as_tuple=True)
                         rev_box, rev_slot, rev_pts = kk, pp, cand_safe[kk, pp]
@@ -404,7 +404,7 @@ def optimize_motion(
                 hard = Se.index_put((rev_pts,), Sb[rev_box, rev_slot])
             loss_rev = config.w_reverse * _robust(((rev_tgt - hard[rev_idx]) ** 2).sum(-1), tau).mean()
             loss = loss + loss_rev
-            terms["reverse"] = float(loss_rev)
+            terms["reverse"] = float(loss_rev.detach())
 
         opt.zero_grad(set_to_none=True)
         loss.backward()
