@@ -458,3 +458,20 @@ def test_real_3dsfl_folders(shared_data: Path, example: str, before: float, afte
         T_gt = np.load(folder / "T_gt.npy")
         np.testing.assert_allclose(pair.ego_T[:3, :3], T_gt[:3, :3], atol=1e-4)
         np.testing.assert_allclose(pair.ego_T[:3, 3], T_gt[:3, 3], atol=2e-3)
+
+
+def test_corrupt_npz_gives_a_named_error(tmp_path):
+    import numpy as np
+    import pytest
+
+    from sfl_core.errors import ScanFormatError
+    from sfl_core.io import load_pair
+
+    good = tmp_path / "good.npz"
+    np.savez(good, pc1=np.zeros((10, 3), np.float32), pc2=np.zeros((10, 3), np.float32))
+    data = good.read_bytes()
+    for name, payload in (("truncated.npz", data[: len(data) // 2]), ("garbage.npz", b"PK\x03\x04" + b"\x00" * 40)):
+        bad = tmp_path / name
+        bad.write_bytes(payload)
+        with pytest.raises(ScanFormatError, match=name):
+            load_pair(bad)

@@ -572,10 +572,32 @@ def _to_lidar(pair: ScanPair, why: str) -> ScanPair:
         )
 
 
+class _NpzArrays(dict):
+    """Every array of an .npz file, read eagerly (so a corrupt member fails here, with the path)."""
+
+    @property
+    def files(self) -> list[str]:
+        return list(self.keys())
+
+    def __enter__(self) -> "_NpzArrays":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+
 def _open_npz(path: Path) -> Any:
+    import zipfile
+    import zlib
+
     try:
-        return np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
+        with np.load(path, allow_pickle=False) as z:
+            if not hasattr(z, "files"):
+                raise ScanFormatError(path, "is a single .npy array, not an .npz archive")
+            return _NpzArrays((k, z[k]) for k in z.files)
+    except ScanFormatError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as exc:
         raise ScanFormatError(path, f"is not a readable .npz file: {exc}") from None
 
 
