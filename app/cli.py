@@ -1,15 +1,18 @@
-"""The ``sfl`` command line: a thin client of ``sfl_core`` (and, in later versions, the project store).
+"""The ``sfl`` command line: a thin client of ``sfl_core`` and of the project store (``app.store``).
 
 Heavy libraries (torch, open3d, scipy) are imported inside the commands that need them, so that
-``sfl --help`` and listing commands answer in well under a second.
+``sfl --help``, ``sfl status`` and ``sfl pairs`` answer in well under a second. Commands with
+``--json`` print one JSON object whose shape is a documented contract (README, "JSON output").
 """
 
 from __future__ import annotations
 
+import json
+import os
+import signal
 import sys
-import time
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
@@ -21,31 +24,348 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-DEFAULT_DEMO_DIR = Path("projects") / "demo-data"
+DEFAULT_DEMO_PROJECT = Path("projects") / "demo"
+JSON_VERSION = 1
+"""Version of every ``--json`` output shape (bumped only on incompatible changes)."""
 
 
-def _fail(message: str, code: int = 2) -> None:
-    """Print a one-line error to stderr and exit: user errors never end in a traceback."""
+def _default_workers() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:
+        return max(1, os.cpu_count() or 1)
+
+
+def _fail(message: str, code: int = 2, *, as_json: bool = False) -> None:
+    """Print a one-line error and exit: user errors never end in a traceback.
+
+    With ``as_json`` the error is also printed to stdout as ``{"ok": false, "error", "status"}``.
+    """
+    if as_json:
+        typer.echo(json.dumps({"ok": False, "error": message, "status": code}))
     typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
     raise typer.Exit(code)
 
 
+def _emit(kind: str, payload: dict) -> None:
+    """Print a ``--json`` payload with its schema header, as one compact line."""
+    assert not {"schema", "schema_version", "ok"} & set(payload), "payload keys clash with the JSON header"
+    typer.echo(json.dumps({"schema": f"sfl.{kind}", "schema_version": JSON_VERSION, "ok": True, **payload},
+                          separators=(",", ":"), allow_nan=False))
+
+
+def _error_code(exc: BaseException) -> int:
+    from app.store.errors import InvalidArgument, NotFoundError
+
+    return 2 if isinstance(exc, (InvalidArgument, NotFoundError, ValueError, FileNotFoundError)) else 1
+
+
+def _user_errors():
+    """The exception types a command turns into a one-line error."""
+    from app.store.errors import StoreError
+
+    return (StoreError, ValueError, FileNotFoundError)
+
+
+def _open_store(project: str, *, as_json: bool = False):
+    from app.projects import resolve_project_arg
+    from app.store import Store
+
+    try:
+        return Store.open(resolve_project_arg(project))
+    except _user_errors() as exc:
+        _fail(str(exc), _error_code(exc), as_json=as_json)
+
+
+def parse_ids(tokens: List[str] | str) -> list[int]:
+    """Pair ids from ``"3"``, ``"3-7"``, ``"1,4,9-12"`` tokens (``ValueError`` naming a bad one)."""
+    if isinstance(tokens, str):
+        tokens = [tokens]
+    out: list[int] = []
+    for token in tokens:
+        for part in str(token).split(","):
+            part = part.strip()
+            if not part:
+                continue
+            lo, sep, hi = part.partition("-")
+            try:
+                a = int(lo)
+                b = int(hi) if sep else a
+            except ValueError:
+                raise ValueError(f"{part!r} is not a pair id or range (use 3, 3-7 or 1,4,9-12)") from None
+            if a < 1 or b < a:
+                raise ValueError(f"{part!r} is not a valid pair id range (ids start at 1, ranges go up)")
+            out.extend(range(a, b + 1))
+    return list(dict.fromkeys(out))
+
+
+def _user_name(getpass) -> str:
+    try:
+        return getpass.getuser()
+    except (KeyError, OSError):  # no USER variable and no passwd entry (some containers)
+        return "cli"
+
+
+def _fmt(x, spec: str = ".3f") -> str:
+    return "-" if x is None else format(x, spec)
+
+
 @app.command()
 def demo(
-    out: Path = typer.Option(DEFAULT_DEMO_DIR, "--out", help="Folder the demo pairs are written to."),
+    project: Path = typer.Option(DEFAULT_DEMO_PROJECT, "--project", help="Project folder of the demo."),
     pairs: int = typer.Option(5, "--pairs", min=1, max=100, help="Number of synthetic pairs."),
     preset: str = typer.Option("default", "--preset", help="Synthetic scene preset (tiny, default, benchmark)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the first pair; pair k uses seed + k."),
-    force: bool = typer.Option(False, "--force", help="Rewrite pairs that already exist."),
+    label_preset: str = typer.Option("argoverse2", "--label-preset", help="Labeller preset (kitti, argoverse2, nuscenes, fast)."),
+    workers: int = typer.Option(min(_default_workers(), 5), "-j", "--workers", min=1, help="Labelling processes."),
+    force: bool = typer.Option(False, "--force", help="Rewrite the demo pairs (and so label them again)."),
 ) -> None:
-    """Write the built-in demo data: synthetic LiDAR scan pairs with exact ground-truth flow."""
-    from app.demo import write_demo_pairs
+    """Create the demo project: synthetic pairs with exact ground truth, imported and auto-labelled."""
+    from app.demo import run_demo
 
     try:
-        summary = write_demo_pairs(out, n_pairs=pairs, preset=preset, seed=seed, force=force)
-    except ValueError as exc:
-        _fail(str(exc))
+        summary = run_demo(project, n_pairs=pairs, preset=preset, seed=seed, label_preset=label_preset,
+                           workers=workers, force=force)
+    except _user_errors() as exc:
+        _fail(str(exc), _error_code(exc))
     typer.echo(summary)
+
+
+@app.command()
+def init(
+    path: str = typer.Argument(..., help="Project folder, or a bare name for projects/NAME."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+) -> None:
+    """Create an empty project (a folder with project.db); an existing project is left as it is."""
+    from app.projects import resolve_project_arg
+    from app.store import Store
+
+    try:
+        root = resolve_project_arg(path)
+        existed = (root / "project.db").is_file()
+        with Store.create(root, exist_ok=True) as store:
+            info = store.info()
+    except _user_errors() as exc:
+        _fail(str(exc), _error_code(exc), as_json=as_json)
+    if as_json:
+        _emit("init", {"project": info["name"], "path": info["path"], "created": not existed,
+                       "db_schema_version": info["schema_version"]})
+    else:
+        typer.echo(f"{'project already exists' if existed else 'created project'} {info['name']} at {info['path']}")
+
+
+@app.command("import")
+def import_(
+    project: str = typer.Argument(..., help="Project folder or name."),
+    source: Path = typer.Argument(..., help="Sequence folder, pair file, or folder of pair files."),
+    format: str = typer.Option(..., "--format", help="kitti, argoverse2, nuscenes, folder or pairs."),
+    step: int = typer.Option(1, "--step", min=1, help="Frame distance of a pair (sequences)."),
+    limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Import at most N pairs."),
+    preset: Optional[str] = typer.Option(None, "--preset", help="Labeller preset recorded for the new pairs."),
+    as_json: bool = typer.Option(False, "--json", help="Print the import report as JSON."),
+) -> None:
+    """Register consecutive scans (or pair files) of SOURCE as pairs of PROJECT; idempotent."""
+    from app.importer import import_source
+
+    store = _open_store(project, as_json=as_json)
+    try:
+        with store:
+            report = import_source(store, source, format, step=step, limit=limit, preset=preset)
+    except _user_errors() as exc:
+        _fail(str(exc), _error_code(exc), as_json=as_json)
+    if as_json:
+        _emit("import", report.to_dict())
+        return
+    r = report
+    typer.echo(f"{r.source} ({r.format}) into {r.project}: pairs {r.pairs_added} added, {r.pairs_kept} already there; "
+               f"frames {r.frames_added} added, {r.frames_kept} kept, {r.frames_changed} changed; {r.seconds:.2f} s")
+    for f in r.failed:
+        typer.echo(f"  failed pair {f['pair_id']} {f['name']}: {f['error']}")
+    for s in r.skipped[:20]:
+        typer.echo(f"  skipped {s['what']}: {s['reason']}")
+    if len(r.skipped) > 20:
+        typer.echo(f"  ... and {len(r.skipped) - 20} more skipped")
+
+
+@app.command()
+def label(
+    project: str = typer.Argument(..., help="Project folder or name."),
+    preset: Optional[str] = typer.Option(None, "--preset", help="Labeller preset for every pair (default: each pair's own)."),
+    workers: int = typer.Option(_default_workers(), "-j", "--workers", min=1, help="Worker processes (or local Dask workers)."),
+    pairs: Optional[str] = typer.Option(None, "--pairs", help="Only these pair ids, e.g. 3,5,10-20."),
+    redo: bool = typer.Option(False, "--redo", help="Label again pairs that already have a fit."),
+    engine: str = typer.Option("process", "--engine", help="process (local pool), dask, or inline (this process)."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address, e.g. tcp://HOST:8786."),
+    threads: int = typer.Option(1, "--threads", min=1, help="torch threads per task."),
+    as_json: bool = typer.Option(False, "--json", help="Print the run report as JSON (no progress bar)."),
+) -> None:
+    """Auto-label the pending pairs of PROJECT in parallel; failures are recorded, the batch goes on."""
+    from app.batch import label_project, progress_bar
+
+    if engine not in ("process", "dask", "inline"):
+        _fail(f"--engine must be process, dask or inline, not {engine!r}", as_json=as_json)
+    if scheduler is not None and engine != "dask":
+        _fail("--scheduler needs --engine dask", as_json=as_json)
+    try:
+        ids = parse_ids(pairs) if pairs is not None else None
+    except ValueError as exc:
+        _fail(f"--pairs: {exc}", as_json=as_json)
+    store = _open_store(project, as_json=as_json)
+    previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    try:
+        with store, progress_bar("label", enabled=not as_json) as bar:
+            report = label_project(store, preset=preset, workers=workers, pair_ids=ids, redo=redo, engine=engine,
+                                   scheduler=scheduler, threads=threads, on_progress=bar)
+    except KeyboardInterrupt:
+        _fail("interrupted; finished pairs are kept, rerun `sfl label` to resume", 130, as_json=as_json)
+    except _user_errors() as exc:
+        _fail(str(exc), _error_code(exc), as_json=as_json)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if as_json:
+        _emit("label", report.to_dict())
+        return
+    r = report
+    if r.total == 0:
+        typer.echo(f"nothing to label in {r.project}" + (f" ({len(r.skipped)} requested pairs already labelled; "
+                                                          "use --redo)" if r.skipped else ""))
+        return
+    typer.echo(f"labelled {r.done} of {r.total} pairs in {r.seconds:.1f} s ({r.pairs_per_s:.2f} pairs/s, "
+               f"{r.workers} {r.engine} worker{'s' if r.workers != 1 else ''}); {r.failed} failed")
+    for f in r.failures[:20]:
+        typer.echo(f"  pair {f['pair_id']}: {f['error']}")
+
+
+@app.command()
+def review(
+    project: str = typer.Argument(..., help="Project folder or name."),
+    args: List[str] = typer.Argument(..., metavar="PAIR... accept|reject", help="Pair ids (3, 3-7, 1,4) then the decision."),
+    note: str = typer.Option("", "--note", help="A note kept with the decision."),
+    reviewer: Optional[str] = typer.Option(None, "--reviewer", help="Reviewer name (default: your user name)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the recorded reviews as JSON."),
+) -> None:
+    """Accept or reject pairs without the web tool (several ids at once; the latest decision wins)."""
+    import getpass
+
+    if len(args) < 2 or args[-1] not in ("accept", "reject"):
+        _fail("give one or more pair ids followed by accept or reject, e.g. `sfl review demo 1 2 accept`",
+              as_json=as_json)
+    try:
+        ids = parse_ids(args[:-1])
+    except ValueError as exc:
+        _fail(str(exc), as_json=as_json)
+    store = _open_store(project, as_json=as_json)
+    try:
+        with store:
+            rows = store.add_reviews(ids, args[-1], reviewer=reviewer or _user_name(getpass), note=note)
+    except _user_errors() as exc:
+        _fail(str(exc), _error_code(exc), as_json=as_json)
+    if as_json:
+        _emit("review", {"reviews": rows})
+    else:
+        typer.echo(f"{args[-1]}ed {len(rows)} pair{'s' if len(rows) != 1 else ''}: {', '.join(str(r['pair_id']) for r in rows)}")
+
+
+@app.command()
+def export(
+    project: str = typer.Argument(..., help="Project folder or name."),
+    out: Path = typer.Argument(..., help="Folder to create with the samples and manifest.json."),
+    approved_only: bool = typer.Option(True, "--approved-only/--all", help="Only accepted pairs (default), or every labelled one."),
+    variants: int = typer.Option(1, "--variants", min=1, max=100, help="Augmented samples per pair."),
+    augment: str = typer.Option("paper", "--augment", help="Augmentation preset: paper, none or traditional."),
+    points: int = typer.Option(8192, "--points", min=0, help="Points per sample (0 = all in the scoring region)."),
+    format: str = typer.Option("npz", "--format", help="npz or kitti-sf."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Base seed of the augmentation and sampling."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT when it holds an earlier sfl export."),
+    from_manifest: Optional[Path] = typer.Option(None, "--from-manifest", help="Regenerate the export a manifest.json describes."),
+    as_json: bool = typer.Option(False, "--json", help="Print the export report as JSON."),
+) -> None:
+    """Write the label sets of reviewed pairs as training samples (atomic, reproducible from its manifest)."""
+    from app.batch import progress_bar
+    from app.export import ExportOptions, export_from_manifest, export_project
+
+    store = _open_store(project, as_json=as_json)
+    try:
+        with store:
+            if from_manifest is not None:
+                report = export_from_manifest(from_manifest, out, project=store.root, overwrite=overwrite)
+            else:
+                options = ExportOptions(approved_only=approved_only, variants=variants, augment=augment,
+                                        points=points, format=format, seed=seed)
+                with progress_bar("export", unit="pairs", enabled=not as_json) as bar:
+                    report = export_project(store, out, options, overwrite=overwrite, on_progress=bar)
+    except _user_errors() as exc:
+        _fail(str(exc), _error_code(exc), as_json=as_json)
+    if as_json:
+        _emit("export", report.to_dict())
+        return
+    r = report
+    typer.echo(f"exported {r.n_samples} samples of {r.n_pairs} pairs ({r.format}) to {r.path} in {r.seconds:.1f} s "
+               f"({r.samples_per_s:.1f} samples/s); manifest {r.manifest_sha256[:19]}")
+
+
+@app.command()
+def status(
+    project: str = typer.Argument(..., help="Project folder or name."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+) -> None:
+    """Counts by status, mean quality and EPE, failures, and the next pair to review."""
+    store = _open_store(project, as_json=as_json)
+    try:
+        with store:
+            s = store.summary()
+    except _user_errors() as exc:
+        _fail(str(exc), _error_code(exc), as_json=as_json)
+    if as_json:
+        _emit("status", s)
+        return
+    lines = [f"project {s['project']} ({s['path']})",
+             f"pairs {s['pairs']}: " + ", ".join(f"{k} {v}" for k, v in s["counts"].items()),
+             f"frames {s['frames']}, fits {s['fits']}, label sets {s['label_sets']}, reviews {s['reviews']}, "
+             f"exports {s['exports']}"]
+    if s["mean_quality"] is not None:
+        lines.append(f"mean quality {s['mean_quality']:.3f} m (mean distance of the warped source to the target; lower is better)")
+    if s["mean_epe3d"] is not None:
+        lines.append(f"mean EPE3D {s['mean_epe3d']:.3f} m ({s['with_gt']} pairs with ground truth)")
+    if s["next_review"] is not None:
+        lines.append(f"next to review: pair {s['next_review']} (worst quality first)")
+    for job in s["jobs_running"]:
+        lines.append(f"running: {job['kind']} job {job['id']}, {job['done'] + job['failed']} of {job['total']} done "
+                     f"(process {job['pid']} on {job['host']})")
+    if s["failed"]:
+        lines.append(f"failed pairs ({s['failed']}):")
+        lines += [f"  {f['pair_id']} {f['name']}: {f['error']}" for f in s["failures"]]
+    typer.echo("\n".join(lines))
+
+
+@app.command()
+def pairs(
+    project: str = typer.Argument(..., help="Project folder or name."),
+    status: Optional[List[str]] = typer.Option(None, "--status", help="Only pairs with this status (repeatable)."),
+    sort: str = typer.Option("id", "--sort", help="id, name, status, quality, epe or updated."),
+    desc: bool = typer.Option(False, "--desc", help="Descending (with --sort quality: worst first)."),
+    limit: Optional[int] = typer.Option(None, "--limit", min=0, help="At most N rows."),
+    offset: int = typer.Option(0, "--offset", min=0, help="Skip the first N rows."),
+    as_json: bool = typer.Option(False, "--json", help="Print the rows as JSON."),
+) -> None:
+    """One row per pair: id, frames, status, quality, EPE when ground truth exists."""
+    store = _open_store(project, as_json=as_json)
+    try:
+        with store:
+            rows = store.list_pairs(status=status or None, sort=sort, descending=desc, limit=limit, offset=offset)
+            total = store.count_pairs(status=status or None)
+    except _user_errors() as exc:
+        _fail(str(exc), _error_code(exc), as_json=as_json)
+    if as_json:
+        _emit("pairs", {"project": store.name, "total": total, "offset": offset, "limit": limit, "pairs": rows})
+        return
+    out = [f"{'id':>6}  {'name':<24} {'frames':<34} {'status':<10} {'preset':<11} {'quality':>8} {'EPE3D':>8}  error"]
+    for r in rows:
+        frames = f"{r['frame1']} -> {r['frame2']}"
+        out.append(f"{r['id']:>6}  {r['name'][:24]:<24} {frames[:34]:<34} {r['status']:<10} {r['preset'][:11]:<11} "
+                   f"{_fmt(r['quality']):>8} {_fmt(r['epe3d']):>8}  {(r['error'] or '')[:80]}")
+    out.append(f"{len(rows)} of {total} pairs" + (f" (status {', '.join(status)})" if status else ""))
+    typer.echo("\n".join(out))
 
 
 @app.command()

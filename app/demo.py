@@ -1,8 +1,9 @@
-"""The built-in demo data: a folder of synthetic scan pairs with exact ground truth.
+"""The built-in demo: a project of synthetic scan pairs with exact ground truth, auto-labelled.
 
-``sfl demo`` calls :func:`write_demo_pairs`. Each pair is a canonical pair file (see
+``sfl demo`` calls :func:`run_demo`, which writes the pairs with :func:`write_demo_pairs` into the
+project's ``data/`` folder, imports them and labels them. Each pair is a canonical pair file (see
 ``sfl_core.io.save_pair``) produced by the synthetic LiDAR generator, deterministic by seed, so the
-demo folder is the same on every machine.
+demo is the same on every machine.
 """
 
 from __future__ import annotations
@@ -86,4 +87,55 @@ def write_demo_pairs(
         )
     lines.append("each file is a canonical pair (pc1, pc2, flow = exact ground truth incl. ego motion, "
                  "ground/dynamic masks, classes, ego_T); read it with `sfl inspect FILE`.")
+    return "\n".join(lines)
+
+
+def run_demo(
+    project: str | Path,
+    *,
+    n_pairs: int = 5,
+    preset: str = "default",
+    seed: int = 0,
+    label_preset: str = "argoverse2",
+    workers: int = 2,
+    force: bool = False,
+    show_progress: bool = True,
+) -> str:
+    """Create (or bring up to date) the demo project and return a printable summary.
+
+    The synthetic pairs are written to ``PROJECT/data`` (:func:`write_demo_pairs`), imported with
+    the ``pairs`` format and labelled with ``label_preset`` behind a progress bar. Everything is
+    idempotent: a second run finds the files, the pairs and the fits in place and does no work.
+    """
+    from app.batch import label_project, labeller_preset_names, progress_bar
+    from app.importer import import_source
+    from app.store import Store
+    from sfl_core.synthetic import SCENE_PRESETS
+
+    if preset not in SCENE_PRESETS:
+        raise ValueError(f"unknown scene preset {preset!r}; choose one of {', '.join(sorted(SCENE_PRESETS))}")
+    if label_preset not in labeller_preset_names():
+        raise ValueError(f"unknown labeller preset {label_preset!r}; choose one of {', '.join(labeller_preset_names())}")
+    root = Path(project)
+    with Store.create(root, exist_ok=True) as store:
+        data_summary = write_demo_pairs(root / "data", n_pairs=n_pairs, preset=preset, seed=seed, force=force,
+                                        show_progress=show_progress)
+        imported = import_source(store, root / "data", "pairs", preset=label_preset, limit=None)
+        with progress_bar("label", enabled=show_progress) as bar:
+            report = label_project(store, preset=label_preset, workers=workers, on_progress=bar)
+        summary = store.summary()
+        rows = store.list_pairs(ids=imported.pair_ids)
+    path = summary["path"]
+    lines = [data_summary.splitlines()[0].replace("demo data in", "demo pairs in"),
+             f"demo project in {path}: {summary['pairs']} pairs, "
+             + ", ".join(f"{k} {v}" for k, v in summary["counts"].items() if v),
+             f"this run: {imported.pairs_added} pairs imported, {report.done} labelled, {report.failed} failed"
+             + (f" in {report.seconds:.1f} s" if report.total else " (nothing to do)")]
+    lines.append(f"{'id':>4}  {'name':<10} {'status':<10} {'quality m':>10} {'EPE3D m':>8}")
+    for r in rows:
+        q = "-" if r["quality"] is None else f"{r['quality']:.3f}"
+        e = "-" if r["epe3d"] is None else f"{r['epe3d']:.3f}"
+        lines.append(f"{r['id']:>4}  {r['name']:<10} {r['status']:<10} {q:>10} {e:>8}")
+    lines.append(f"next: sfl status {root} | sfl pairs {root} --sort quality --desc | "
+                 f"sfl review {root} 1 accept | sfl export {root} OUT")
     return "\n".join(lines)

@@ -37,27 +37,34 @@ def test_light_commands_do_not_import_torch_or_open3d():
     assert out.stdout.strip() == "none"
 
 
-def test_demo_writes_pairs_with_ground_truth_and_is_idempotent(tmp_path):
+def test_demo_creates_a_labelled_project_and_is_idempotent(tmp_path):
+    from app.store import Store
     from sfl_core.io import load_pair
 
-    out = tmp_path / "demo"
-    res = runner.invoke(app, ["demo", "--out", str(out), "--pairs", "2", "--preset", "tiny", "--seed", "7"])
+    project = tmp_path / "demo"
+    args = ["demo", "--project", str(project), "--pairs", "2", "--preset", "tiny", "--seed", "1",
+            "--label-preset", "fast", "-j", "1"]
+    res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
-    assert "written" in res.output and "pair_001.npz" in res.output
-    pair = load_pair(out / "pair_000.npz")
+    assert f"demo project in {project.resolve()}" in res.output and "2 labelled" in res.output
+    pair = load_pair(project / "data" / "pair_000.npz")
     assert pair.flow_kind == "gt" and pair.flow.shape == pair.pc1.shape
     assert pair.dynamic.any() and pair.ground1.any() and pair.ego_T is not None
-    assert (out / "manifest.json").is_file()
-    before = (out / "pair_000.npz").stat().st_mtime_ns
-    res = runner.invoke(app, ["demo", "--out", str(out), "--pairs", "2", "--preset", "tiny", "--seed", "7"])
-    assert res.exit_code == 0 and "kept" in res.output and "written" not in res.output
-    assert (out / "pair_000.npz").stat().st_mtime_ns == before
+    with Store.open(project) as store:
+        assert store.status_counts()["labelled"] == 2 and all(r["epe3d"] is not None for r in store.list_pairs())
+        fits = store.summary()["fits"]
+    before = (project / "data" / "pair_000.npz").stat().st_mtime_ns
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0 and "nothing to do" in res.output and "0 pairs imported" in res.output
+    assert (project / "data" / "pair_000.npz").stat().st_mtime_ns == before
+    with Store.open(project) as store:
+        assert store.summary()["fits"] == fits
 
 
 def test_demo_rejects_unknown_preset(tmp_path):
-    res = runner.invoke(app, ["demo", "--out", str(tmp_path), "--preset", "nope"])
+    res = runner.invoke(app, ["demo", "--project", str(tmp_path / "d"), "--preset", "nope"])
     assert res.exit_code == 2
-    assert "unknown scene preset 'nope'" in res.output
+    assert "unknown scene preset 'nope'" in res.output and not (tmp_path / "d").exists()
 
 
 def test_inspect_pair_and_scan(tmp_path):
@@ -101,10 +108,10 @@ def test_make_run_smoke(tmp_path):
     if not (ROOT / ".venv" / "bin" / "sfl").exists():
         pytest.skip("the project venv is not installed (make run would install it)")
     out = tmp_path / "demo"
-    env = dict(os.environ, DEMO_ARGS=f"--out {out} --pairs 1 --preset tiny")
+    env = dict(os.environ, DEMO_ARGS=f"--project {out} --pairs 1 --preset tiny --seed 1 --label-preset fast -j 1")
     res = subprocess.run(["make", "-s", "run"], cwd=ROOT, capture_output=True, text=True, env=env, timeout=600)
     assert res.returncode == 0, res.stdout + res.stderr
-    assert (out / "pair_000.npz").is_file() and "demo data in" in res.stdout
+    assert (out / "data" / "pair_000.npz").is_file() and "demo project in" in res.stdout
 
 
 def _write_bins(tmp_path, pair):

@@ -1,0 +1,373 @@
+"""``sfl export``: write the label sets of reviewed pairs as training samples, atomically and
+reproducibly.
+
+For every exported pair (accepted ones by default) the current fit is augmented ``variants``
+times (:mod:`sfl_core.augment`, preset ``paper`` / ``none`` / ``traditional``) on ``points``
+source rows sampled from the scoring region (finite, non-ground by the fit's own ground mask,
+|x| and |y| under 35 m; fewer rows are padded by repetition, FLOT-style). Each variant is one
+sample:
+
+``npz`` (one file per sample, ``{pair:06d}_{variant:03d}.npz``, lidar frame, z up):
+    ``pc1, pc2, flow`` (S,3) float32 with ``flow == pc2 - pc1`` exactly; ``dynamic`` (S,) bool;
+    ``box`` (S,) int64, the dynamic box moving the row, -1 = background; ``rows`` (S,) int64 rows of
+    the source file; the fit's motion parameters ``ego_T`` (4,4), ``boxes`` (K,7), ``box_T``
+    (K,4,4), ``motion_prob`` (K,), ``kept`` (K,), ``point_box`` (S,) (the fit's own row-to-box
+    assignment, so a training Dataset can draw fresh augmentations); the variant's own
+    ``label_ego_T``, ``label_box_T``, ``threshold``; and ``pair_id, fit_id, label_set_id, seed,
+    variant`` (int64 scalars).
+``kitti-sf`` (one folder per sample, ``{pair:06d}_{variant:03d}/pc1.npy`` and ``pc2.npy``):
+    the FLOT / HPLFlowNet KITTI layout: (S,3) float32 in the camera frame (x right, y down, z
+    forward), ground removed, ``pc2 = pc1 + flow`` row-aligned.
+
+``manifest.json`` records the software versions, the options and augmentation config, every
+pair's source files with their checksums, fit file and checksum, label set and seed, and per
+sample its checksum and figures, so :func:`export_from_manifest` regenerates the export bit for
+bit. The export is written to a hidden temporary folder beside ``OUT`` and renamed into place at
+the end; a failure (disk full included) removes the temporary folder and leaves ``OUT`` as it was.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+import uuid
+import zipfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from app.store import Store
+from app.store.errors import ConflictError, ExportError, FileChanged, InvalidArgument, StoreError, os_error
+
+EXPORT_FORMATS: tuple[str, ...] = ("npz", "kitti-sf")
+MANIFEST = "manifest.json"
+MANIFEST_SCHEMA = "sfl.export"
+MANIFEST_VERSION = 1
+_ZIP_TIME = (1980, 1, 1, 0, 0, 0)
+
+
+@dataclass(frozen=True)
+class ExportOptions:
+    """What to export."""
+
+    approved_only: bool = True
+    """Only accepted pairs (default); False exports every labelled or accepted pair (not rejected)."""
+    variants: int = 1
+    """Augmented samples per pair, 1-100."""
+    augment: str = "paper"
+    """Augmentation preset: ``paper``, ``none`` (the fit's own flow) or ``traditional``."""
+    points: int = 8192
+    """Source rows per sample; 0 = every row of the scoring region."""
+    format: str = "npz"
+    """``npz`` (lidar frame, everything) or ``kitti-sf`` (camera-frame pc1.npy / pc2.npy folders)."""
+    seed: int = 0
+    """Base seed; pair p draws with :func:`pair_seed` (seed, p)."""
+
+    def __post_init__(self) -> None:
+        if self.format not in EXPORT_FORMATS:
+            raise InvalidArgument(f"unknown export format {self.format!r}; choose from {', '.join(EXPORT_FORMATS)}")
+        if isinstance(self.variants, bool) or not isinstance(self.variants, int) or not 1 <= self.variants <= 100:
+            raise InvalidArgument(f"--variants must be an integer in [1, 100], got {self.variants!r}")
+        if isinstance(self.points, bool) or not isinstance(self.points, int) or self.points < 0:
+            raise InvalidArgument(f"--points must be an integer >= 0, got {self.points!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise InvalidArgument(f"--seed must be a non-negative integer, got {self.seed!r}")
+        from sfl_core.augment import AUGMENT_PRESETS
+
+        if self.augment not in AUGMENT_PRESETS:
+            raise InvalidArgument(f"unknown augment preset {self.augment!r}; choose from {', '.join(AUGMENT_PRESETS)}")
+
+
+@dataclass
+class ExportReport:
+    """What an export wrote (``sfl export --json`` prints :meth:`to_dict`)."""
+
+    project: str
+    path: str
+    format: str
+    export_id: int | None = None
+    n_pairs: int = 0
+    n_samples: int = 0
+    skipped: list[dict] = field(default_factory=list)
+    manifest_sha256: str = ""
+    seconds: float = 0.0
+
+    @property
+    def samples_per_s(self) -> float:
+        """Samples written per second of wall time."""
+        return self.n_samples / self.seconds if self.seconds > 0 else 0.0
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict of every field plus ``samples_per_s``."""
+        return dict(asdict(self), samples_per_s=self.samples_per_s)
+
+
+def pair_seed(seed: int, pair_id: int) -> int:
+    """The label-set seed of pair ``pair_id`` in an export with base ``seed`` (a 32-bit integer)."""
+    import numpy as np
+
+    return int(np.random.SeedSequence([int(seed), int(pair_id)]).generate_state(1, dtype=np.uint32)[0])
+
+
+def write_npz(path: Path, arrays: dict) -> None:
+    """Write arrays as an uncompressed ``.npz`` whose bytes depend only on the arrays (fixed zip
+    timestamps, fixed order), unlike ``np.savez``, which stamps the current time."""
+    import numpy as np
+
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as zf:
+        for name, value in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_TIME)
+            info.external_attr = 0o644 << 16
+            with zf.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
+
+
+def write_npy(path: Path, array) -> None:
+    """``np.save`` without pickle (the .npy format is deterministic)."""
+    import numpy as np
+
+    with open(path, "wb") as f:
+        np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
+
+
+def _sha256(path: Path) -> str:
+    from app.importer import file_checksum
+
+    return file_checksum(path)
+
+
+def _is_sfl_export(path: Path) -> bool:
+    try:
+        return json.loads((path / MANIFEST).read_text()).get("schema") == MANIFEST_SCHEMA
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def plan_export(store: Store, options: ExportOptions) -> tuple[list[dict], list[dict]]:
+    """``(pairs, skipped)``: what :func:`export_project` will write, one entry per pair.
+
+    Each entry: ``pair_id, name, fit_id, label_set_id, seed, fit_file, fit_sha256, ground_file,
+    quality, epe3d, inputs`` (the pair's sources as :meth:`app.store.Store.pair_inputs`).
+    """
+    from sfl_core.augment import resolve_augment_config, with_overrides
+
+    cfg = with_overrides(resolve_augment_config(options.augment), variants=options.variants)
+    statuses = ["accepted"] if options.approved_only else ["labelled", "accepted"]
+    rows = store.list_pairs(status=statuses, sort="id")
+    plan, skipped = [], []
+    for row in rows:
+        if row["fit_id"] is None:
+            skipped.append({"pair_id": row["id"], "reason": "no current fit"})
+            continue
+        fit = store.get_fit(row["fit_id"])
+        seed = pair_seed(options.seed, row["id"])
+        ls = store.label_set(fit_id=fit["id"], augment=options.augment, config=cfg.to_dict(), seed=seed,
+                             variants=options.variants)
+        plan.append({
+            "pair_id": row["id"], "name": row["name"], "fit_id": fit["id"], "label_set_id": ls["id"], "seed": seed,
+            "fit_file": fit["path"], "fit_sha256": fit["checksum"], "ground_file": fit["ground_path"],
+            "quality": fit["quality"], "epe3d": fit["epe3d"], "inputs": store.pair_inputs(row["id"]),
+        })
+    return plan, skipped
+
+
+def export_project(
+    store: Store,
+    out: str | Path,
+    options: ExportOptions = ExportOptions(),
+    *,
+    overwrite: bool = False,
+    on_progress: Callable[[dict], None] | None = None,
+) -> ExportReport:
+    """Export the project's reviewed label sets to the folder ``out`` (module docstring).
+
+    overwrite: replace ``out`` when it already holds an sfl export (anything else is refused).
+    on_progress: called after each pair with ``{"total", "done", "pair_id"}``.
+    Raises :class:`ConflictError` when there is nothing to export, :class:`ExportError` (disk full,
+    permissions, existing ``out``) with nothing left half-written.
+    """
+    t0 = time.perf_counter()
+    out = Path(out)
+    _check_target(out, overwrite)
+    job = store.start_job("export", {"out": str(out), **asdict(options)}, exclusive=False)
+    try:
+        plan, skipped = plan_export(store, options)
+        if not plan:
+            which = "accepted" if options.approved_only else "labelled or accepted"
+            raise ConflictError(f"project {store.name} has no {which} pairs to export"
+                                + (" (accept some with `sfl review`, or pass --all)" if options.approved_only else ""))
+        store.update_job(job["id"], total=len(plan))
+        manifest = _manifest_head(store.root, options)
+        manifest["pairs"] = plan
+        n_samples, digest = _write_export(store.root, manifest, out, overwrite, on_progress)
+        row = store.add_export(path=str(out.resolve()), format=options.format, params=asdict(options),
+                               n_pairs=len(plan), n_samples=n_samples, manifest_sha256=digest)
+    except BaseException as exc:
+        store.finish_job(job["id"], "cancelled" if isinstance(exc, KeyboardInterrupt) else "failed",
+                         f"{type(exc).__name__}: {exc}")
+        raise
+    store.finish_job(job["id"], "done", f"{n_samples} samples to {out}")
+    return ExportReport(project=store.name, path=str(out.resolve()), format=options.format, export_id=row["id"],
+                        n_pairs=len(plan), n_samples=n_samples, skipped=skipped, manifest_sha256=digest,
+                        seconds=time.perf_counter() - t0)
+
+
+def export_from_manifest(manifest_path: str | Path, out: str | Path, *, project: str | Path | None = None,
+                         overwrite: bool = False) -> ExportReport:
+    """Write again, bit for bit, the export described by ``manifest_path`` into ``out``.
+
+    project: the project folder (default: the one recorded in the manifest). The recorded fit
+    files and sources must be unchanged (checksums are verified; :class:`FileChanged` otherwise).
+    """
+    t0 = time.perf_counter()
+    manifest = json.loads(Path(manifest_path).read_text())
+    if manifest.get("schema") != MANIFEST_SCHEMA or manifest.get("schema_version") != MANIFEST_VERSION:
+        raise InvalidArgument(f"{manifest_path} is not an sfl export manifest (version {MANIFEST_VERSION})")
+    root = Path(project) if project is not None else Path(manifest["project"]["path"])
+    out = Path(out)
+    _check_target(out, overwrite)
+    n_samples, digest = _write_export(root, manifest, out, overwrite, None)
+    return ExportReport(project=root.resolve().name, path=str(out.resolve()), format=manifest["options"]["format"],
+                        n_pairs=len(manifest["pairs"]), n_samples=n_samples, manifest_sha256=digest,
+                        seconds=time.perf_counter() - t0)
+
+
+def _check_target(out: Path, overwrite: bool) -> None:
+    if out.exists():
+        if not overwrite:
+            raise ExportError(f"{out} already exists; choose a new folder, or pass --overwrite to replace an earlier export")
+        if not out.is_dir() or not _is_sfl_export(out):
+            raise ExportError(f"{out} is not an sfl export (no {MANIFEST} of schema {MANIFEST_SCHEMA}); refusing to replace it")
+
+
+def _manifest_head(root: Path, options: ExportOptions) -> dict:
+    import numpy as np
+
+    from app.store import software_version
+    from sfl_core.augment import resolve_augment_config, with_overrides
+
+    cfg = with_overrides(resolve_augment_config(options.augment), variants=options.variants)
+    return {
+        "schema": MANIFEST_SCHEMA, "schema_version": MANIFEST_VERSION,
+        "software": {"sfl": software_version(), "numpy": np.__version__},
+        "project": {"name": root.resolve().name, "path": str(root.resolve())},
+        "options": asdict(options), "augment_config": cfg.to_dict(),
+        "sampling": "sfl_core.preprocess.sample_indices(evaluation_mask(pc1, ground=fit ground1), points, seed)",
+    }
+
+
+def _write_export(root: Path, manifest: dict, out: Path, overwrite: bool, on_progress) -> tuple[int, str]:
+    """Write every sample and the manifest into a temporary folder, then rename it to ``out``."""
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    doing = f"writing the export to {out}"
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp.mkdir()
+        samples = []
+        for k, entry in enumerate(manifest["pairs"]):
+            samples += _write_pair(root, entry, manifest, tmp)
+            if on_progress is not None:
+                on_progress({"total": len(manifest["pairs"]), "done": k + 1, "pair_id": entry["pair_id"]})
+        manifest = dict(manifest, samples=samples)
+        text = json.dumps(manifest, indent=1, sort_keys=True, allow_nan=False)
+        (tmp / MANIFEST).write_text(text)
+        digest = "sha256:" + hashlib.sha256(text.encode()).hexdigest()
+        _swap_in(tmp, out, overwrite)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        mapped = os_error(exc, doing)
+        if mapped is not None:
+            raise ExportError(f"{mapped}; nothing was written") from None
+        raise ExportError(f"failed while {doing} ({exc}); nothing was written") from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return len(samples), digest
+
+
+def _swap_in(tmp: Path, out: Path, overwrite: bool) -> None:
+    if out.exists() and overwrite:
+        old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
+        os.rename(out, old)
+        os.rename(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.rename(tmp, out)
+
+
+def _load_fit_checked(root: Path, entry: dict):
+    from app.projects import inside_project
+    from sfl_core.labeller.fit import load_fit
+
+    path = inside_project(root, entry["fit_file"])
+    if not path.is_file():
+        raise FileChanged(f"fit file {path} of pair {entry['pair_id']} is missing")
+    if entry.get("fit_sha256") and _sha256(path) != entry["fit_sha256"]:
+        raise FileChanged(f"fit file {path} of pair {entry['pair_id']} changed since it was recorded (checksum differs)")
+    fit = load_fit(path)
+    import numpy as np
+
+    with np.load(inside_project(root, entry["ground_file"])) as z:
+        ground1 = z["ground1"]
+    return fit, ground1
+
+
+def _write_pair(root: Path, entry: dict, manifest: dict, tmp: Path) -> list[dict]:
+    import numpy as np
+
+    from app.batch import inputs_from_store, load_inputs
+    from sfl_core.augment import AugmentConfig, make_label
+    from sfl_core.frames import lidar_to_camera
+    from sfl_core.metrics import evaluation_mask
+    from sfl_core.preprocess import sample_indices
+
+    options = manifest["options"]
+    cfg = AugmentConfig.from_dict(manifest["augment_config"])
+    inputs = entry["inputs"]
+    try:
+        pair = load_inputs(inputs["kind"], inputs["name"], inputs["pair_path"], inputs["pair_format"],
+                           inputs_from_store(inputs))
+        fit, ground1 = _load_fit_checked(root, entry)
+    except (FileNotFoundError, ValueError, StoreError) as exc:
+        raise ExportError(f"pair {entry['pair_id']} cannot be exported: {exc}") from None
+    if len(fit.flow) != len(pair.pc1) or len(ground1) != len(pair.pc1):
+        raise ExportError(f"pair {entry['pair_id']}: the fit has {len(fit.flow)} rows but the source scan "
+                          f"{len(pair.pc1)}; relabel it")
+    region = evaluation_mask(pair.pc1, ground=ground1)
+    if not region.any():
+        raise ExportError(f"pair {entry['pair_id']} has no non-ground point within 35 m to export")
+    seed = int(entry["seed"])
+    rows = np.flatnonzero(region) if options["points"] == 0 else sample_indices(region, options["points"], seed=seed)
+    samples = []
+    for v in range(options["variants"]):
+        label = make_label(pair.pc1, fit, cfg, seed=seed, variant=v, rows=rows)
+        stem = f"{entry['pair_id']:06d}_{v:03d}"
+        if options["format"] == "npz":
+            files = [f"{stem}.npz"]
+            write_npz(tmp / files[0], {
+                "pc1": label.pc1, "pc2": label.pc2, "flow": label.flow, "dynamic": label.dynamic,
+                "box": label.box.astype(np.int64), "rows": label.rows.astype(np.int64),
+                "point_box": fit.point_box[rows].astype(np.int64),
+                "ego_T": fit.ego_T, "boxes": fit.boxes, "box_T": fit.box_T, "motion_prob": fit.motion_prob,
+                "kept": fit.kept, "label_ego_T": label.ego_T, "label_box_T": label.box_T,
+                "threshold": np.float64(label.threshold),
+                "pair_id": np.int64(entry["pair_id"]), "fit_id": np.int64(entry["fit_id"]),
+                "label_set_id": np.int64(entry["label_set_id"]), "seed": np.int64(seed), "variant": np.int64(v),
+            })
+        else:
+            files = [f"{stem}/pc1.npy", f"{stem}/pc2.npy"]
+            (tmp / stem).mkdir()
+            write_npy(tmp / files[0], lidar_to_camera(label.pc1))
+            write_npy(tmp / files[1], lidar_to_camera(label.pc2))
+        speed = np.linalg.norm(label.flow.astype(np.float64), axis=1)
+        samples.append({
+            "files": files, "sha256": [_sha256(tmp / f) for f in files],
+            "pair_id": entry["pair_id"], "fit_id": entry["fit_id"], "label_set_id": entry["label_set_id"],
+            "seed": seed, "variant": v, "n_points": int(label.n_points), "n_dynamic": int(label.dynamic.sum()),
+            "n_dynamic_boxes": int(label.dynamic_boxes.sum()), "threshold": float(label.threshold),
+            "mean_flow_m": float(speed.mean()), "max_flow_m": float(speed.max()),
+        })
+    return samples

@@ -1,0 +1,184 @@
+"""``sfl export``: sample contents, the kitti-sf layout, bit-for-bit reproducibility, atomicity."""
+
+from __future__ import annotations
+
+import errno
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from app.batch import label_project
+from app.cli import app
+from app.export import ExportOptions, export_from_manifest, export_project
+from app.importer import file_checksum, import_source
+from app.store import ConflictError, ExportError, Store
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory):
+    """Three tiny pairs labelled with the fast preset; pairs 1 and 2 accepted, pair 3 only labelled."""
+    from sfl_core.io import save_pair
+    from sfl_core.synthetic import simulate_pair
+
+    base = tmp_path_factory.mktemp("export")
+    (base / "src").mkdir()
+    for k, seed in enumerate((1, 2, 3)):
+        save_pair(base / "src" / f"pair_{k:03d}.npz", simulate_pair("tiny", seed=seed).pair)
+    store = Store.create(base / "proj")
+    import_source(store, base / "src", "pairs", preset="fast")
+    report = label_project(store, engine="inline")
+    assert report.done == 3
+    store.add_reviews([1, 2], "accept", reviewer="ana")
+    yield store
+    store.close()
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_npz_samples_hold_exact_labels_and_the_fit(project, tmp_path):
+    from sfl_core.io import load_pair
+    from sfl_core.labeller.fit import load_fit
+    from sfl_core.metrics import evaluation_mask
+
+    out = tmp_path / "out"
+    r = export_project(project, out, ExportOptions(variants=2, points=4096))
+    assert (r.n_pairs, r.n_samples) == (2, 4)
+    assert sorted(p.name for p in out.iterdir()) == ["000001_000.npz", "000001_001.npz", "000002_000.npz",
+                                                     "000002_001.npz", "manifest.json"]
+    manifest = json.loads((out / "manifest.json").read_text())
+    entry = manifest["pairs"][0]
+    fit_row = project.get_fit(entry["fit_id"])
+    fit = load_fit(project.project_file(fit_row["path"]))
+    pair = load_pair(entry["inputs"]["pair_path"])
+    with np.load(project.project_file(fit_row["ground_path"])) as g:
+        region = evaluation_mask(pair.pc1, ground=g["ground1"])
+    with np.load(out / "000001_001.npz") as z:
+        s = {k: z[k] for k in z.files}
+    assert s["pc1"].shape == (4096, 3) and s["pc1"].dtype == np.float32 and s["pc2"].dtype == np.float32
+    np.testing.assert_array_equal(s["pc2"] - s["pc1"], s["flow"])
+    np.testing.assert_array_equal(s["pc1"], pair.pc1[s["rows"]])
+    assert region[s["rows"]].all()  # finite, non-ground, inside 35 m
+    assert s["dynamic"].dtype == np.bool_ and np.array_equal(s["dynamic"], s["box"] >= 0)
+    np.testing.assert_array_equal(s["ego_T"], fit.ego_T)
+    np.testing.assert_array_equal(s["point_box"], fit.point_box[s["rows"]])
+    assert s["box_T"].shape == (len(fit.boxes), 4, 4) and s["motion_prob"].shape == (len(fit.boxes),)
+    assert int(s["variant"]) == 1 and int(s["pair_id"]) == 1 and int(s["seed"]) == entry["seed"]
+    assert not np.allclose(s["label_ego_T"], fit.ego_T)  # the paper preset perturbs the ego motion
+
+    ls = project.get_label_set(int(s["label_set_id"]))
+    assert ls["fit_id"] == entry["fit_id"] and ls["variants"] == 2 and ls["augment"] == "paper"
+    assert entry["fit_sha256"] == file_checksum(project.project_file(fit_row["path"]))
+    assert entry["inputs"]["frames"][0]["checksum"] == file_checksum(entry["inputs"]["pair_path"])
+    sample = manifest["samples"][1]
+    assert sample["files"] == ["000001_001.npz"] and sample["sha256"] == [file_checksum(out / "000001_001.npz")]
+    assert sample["n_points"] == 4096 and sample["mean_flow_m"] > 0
+    assert manifest["software"]["sfl"] and manifest["augment_config"]["name"] == "paper"
+    row = project.get_export(r.export_id)
+    assert row["manifest_sha256"] == file_checksum(out / "manifest.json") == r.manifest_sha256
+
+    plain = export_project(project, tmp_path / "plain", ExportOptions(augment="none", points=0))
+    with np.load(tmp_path / "plain" / "000002_000.npz") as z:
+        np.testing.assert_allclose(z["flow"], fit_flow(project, 2)[z["rows"]], atol=1e-5)
+    assert plain.n_samples == 2
+
+
+def fit_flow(store: Store, pair_id: int) -> np.ndarray:
+    from sfl_core.labeller.fit import load_fit
+
+    return load_fit(store.project_file(store.get_fit(store.get_pair(pair_id)["fit_id"])["path"])).flow
+
+
+def test_kitti_sf_layout_is_camera_frame_ground_free_and_row_aligned(project, tmp_path):
+    from sfl_core.frames import lidar_to_camera
+
+    opts = dict(variants=1, points=2048, seed=3, approved_only=False)
+    export_project(project, tmp_path / "npz", ExportOptions(**opts))
+    r = export_project(project, tmp_path / "ksf", ExportOptions(format="kitti-sf", **opts))
+    assert r.n_samples == 3
+    folder = tmp_path / "ksf" / "000003_000"
+    assert sorted(p.name for p in folder.iterdir()) == ["pc1.npy", "pc2.npy"]
+    pc1, pc2 = np.load(folder / "pc1.npy"), np.load(folder / "pc2.npy")
+    with np.load(tmp_path / "npz" / "000003_000.npz") as z:
+        lidar1, flow = z["pc1"], z["flow"]
+    assert pc1.shape == (2048, 3) and pc1.dtype == np.float32
+    np.testing.assert_array_equal(pc1, lidar_to_camera(lidar1))
+    np.testing.assert_array_equal(pc2 - pc1, lidar_to_camera(flow))
+    # Camera frame: z is the lidar's forward x, y points down (ground, removed, would be near +1.7 m).
+    np.testing.assert_array_equal(pc1[:, 2], lidar1[:, 0])
+    np.testing.assert_array_equal(pc1[:, 1], -lidar1[:, 2])
+
+
+def test_exports_are_reproducible_bit_for_bit(project, tmp_path):
+    opts = ExportOptions(variants=2, points=1024, seed=7)
+    export_project(project, tmp_path / "a", opts)
+    export_project(project, tmp_path / "b", opts)
+    a = _files(tmp_path / "a")
+    assert a == _files(tmp_path / "b") and len(a) == 5
+    export_from_manifest(tmp_path / "a" / "manifest.json", tmp_path / "c")
+    assert _files(tmp_path / "c") == a
+    res = runner.invoke(app, ["export", str(project.root), str(tmp_path / "d"), "--from-manifest",
+                              str(tmp_path / "a" / "manifest.json")])
+    assert res.exit_code == 0, res.output
+    assert _files(tmp_path / "d") == a
+    export_project(project, tmp_path / "e", ExportOptions(variants=2, points=1024, seed=8))
+    assert _files(tmp_path / "e")["000001_000.npz"] != a["000001_000.npz"]
+
+
+def test_a_failed_export_leaves_nothing_and_existing_folders_are_protected(project, tmp_path, monkeypatch):
+    import app.export as export_mod
+
+    calls = []
+    real = export_mod.write_npz
+
+    def fill_up(path, arrays):
+        calls.append(path)
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        real(path, arrays)
+
+    monkeypatch.setattr(export_mod, "write_npz", fill_up)
+    out = tmp_path / "full" / "out"
+    with pytest.raises(ExportError, match="disk full while writing the export") as err:
+        export_project(project, out, ExportOptions(points=512))
+    assert "nothing was written" in str(err.value)
+    assert not out.exists() and list((tmp_path / "full").iterdir()) == []
+    assert project.list_jobs()[0]["state"] == "failed"
+    monkeypatch.setattr(export_mod, "write_npz", real)
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    with pytest.raises(ExportError, match="already exists"):
+        export_project(project, mine)
+    with pytest.raises(ExportError, match="not an sfl export"):
+        export_project(project, mine, overwrite=True)
+    assert (mine / "notes.txt").read_text() == "keep me"
+    first = export_project(project, tmp_path / "again", ExportOptions(points=256, variants=1))
+    second = export_project(project, tmp_path / "again", ExportOptions(points=256, variants=3), overwrite=True)
+    assert first.n_samples == 2 and second.n_samples == 6
+    assert len(list((tmp_path / "again").glob("*.npz"))) == 6
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_export_command_json_and_nothing_to_export(project, tmp_path):
+    res = runner.invoke(app, ["export", str(project.root), str(tmp_path / "o"), "--points", "512", "--json"])
+    assert res.exit_code == 0, res.output
+    r = json.loads(res.output)
+    assert r["schema"] == "sfl.export" and r["n_samples"] == 2 and r["format"] == "npz" and r["samples_per_s"] > 0
+    res = runner.invoke(app, ["export", str(project.root), str(tmp_path / "k"), "--all", "--format", "kitti-sf",
+                              "--points", "256", "--variants", "2"])
+    assert res.exit_code == 0 and "exported 6 samples of 3 pairs (kitti-sf)" in res.output
+    res = runner.invoke(app, ["export", str(project.root), str(tmp_path / "x"), "--augment", "wild"])
+    assert res.exit_code == 2 and "unknown augment preset 'wild'" in res.output
+    with Store.create(tmp_path / "empty") as empty:
+        with pytest.raises(ConflictError, match="no accepted pairs"):
+            export_project(empty, tmp_path / "y")
+    res = runner.invoke(app, ["export", str(tmp_path / "empty"), str(tmp_path / "y")])
+    assert res.exit_code == 1 and "no accepted pairs to export" in res.output and not (tmp_path / "y").exists()

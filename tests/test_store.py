@@ -1,0 +1,362 @@
+"""The project store: schema, queries for the CLI and web tool, reviews, jobs, concurrency, paths."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from app.cli import app
+from app.projects import check_project_name, inside_project, project_dir_for_name, resolve_project_arg
+from app.store import (
+    PAIR_STATUSES,
+    SCHEMA_VERSION,
+    ConflictError,
+    InvalidArgument,
+    InvalidProjectPath,
+    PairNotFound,
+    ProjectBusy,
+    ProjectExists,
+    ProjectNotFound,
+    SchemaTooNew,
+    Store,
+    StoreBusy,
+)
+from app.store.schema import migrations
+
+ROOT = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+
+
+def _fill(store: Store, n: int, *, gt_every: int = 2) -> list[int]:
+    """Register ``n`` pairs of fake frames; pair k gets quality (k * 7 % n) / 100 once "fitted"."""
+    ids = []
+    with store.write():
+        src = store.register_source("/data/seq", "kitti", 1, [])
+        frames = [store.register_frame(source_id=src, path=f"/data/seq/{i:06d}.bin", key="", name=f"{i:06d}",
+                                       format="kitti", checksum=f"sha256:{i}", n_points=100)[0] for i in range(n + 1)]
+        for k in range(n):
+            pid, outcome = store.register_pair(source_id=src, frame1_id=frames[k], frame2_id=frames[k + 1],
+                                               name=f"p{k}", preset="fast",
+                                               flow_kind="gt" if k % gt_every == 0 else "none")
+            assert outcome == "added"
+            ids.append(pid)
+    return ids
+
+
+def _fake_fit(store: Store, pair_id: int, quality: float | None, *, ok: bool = True, epe: float | None = None) -> int:
+    fit = store.begin_fit(pair_id, job_id=None, preset="fast")
+    store.finish_fit(fit["id"], {"ok": ok, "quality": quality, "outlier_share": 0.1, "epe3d": epe,
+                                 "error": None if ok else "scan file x is missing", "config": {"a": 1},
+                                 "n_boxes": 3, "n_kept": 1, "n_dynamic": 10, "final_loss": 0.5, "seconds": 1.0})
+    return fit["id"]
+
+
+@pytest.fixture
+def store(tmp_path):
+    s = Store.create(tmp_path / "proj")
+    yield s
+    s.close()
+
+
+def test_schema_version_matches_the_migrations_and_pragmas_are_set(store):
+    assert SCHEMA_VERSION == len(migrations.pending(_memory_db())) == 1
+    assert store.db.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
+    assert store.db.journal_mode == "wal"
+    assert store.db.execute("PRAGMA foreign_keys").fetchone()[0] == 1
+    assert [m.name for m in migrations.applied(store.db)] == ["0001_initial"]
+    assert {"frames", "pairs", "fits", "label_sets", "reviews", "exports", "jobs"} <= set(store.db.table_names())
+    assert store.integrity_check() == "ok"
+    # Foreign keys are enforced: a pair cannot point at frames that do not exist.
+    with pytest.raises(sqlite3.IntegrityError):
+        with store.write() as db:
+            db.execute("INSERT INTO pairs (source_id, frame1_id, frame2_id, name, preset, created_at, updated_at) "
+                       "VALUES (99, 98, 97, 'x', 'fast', 'now', 'now')")
+
+
+def _memory_db():
+    from sqlite_utils import Database
+
+    return Database(memory=True)
+
+
+def test_create_open_and_refusals(tmp_path):
+    with pytest.raises(ProjectNotFound, match="sfl init"):
+        Store.open(tmp_path / "nothing")
+    with Store.create(tmp_path / "a") as s:
+        assert s.info()["name"] == "a" and (tmp_path / "a" / "fits").is_dir()
+    with pytest.raises(ProjectExists, match="already an sfl project"):
+        Store.create(tmp_path / "a")
+    Store.create(tmp_path / "a", exist_ok=True).close()
+    other = tmp_path / "data"
+    other.mkdir()
+    (other / "keep.txt").write_text("mine")
+    with pytest.raises(ProjectExists, match="other content"):
+        Store.create(other)
+    assert sorted(p.name for p in other.iterdir()) == ["keep.txt"]
+    with pytest.raises(InvalidProjectPath):
+        Store.create(tmp_path / "bad name!")
+
+
+def test_permission_and_disk_errors_are_one_sentence(tmp_path, monkeypatch):
+    import errno
+
+    def denied(self, *args, **kwargs):
+        raise PermissionError(errno.EACCES, "Permission denied", str(self))
+
+    monkeypatch.setattr(Path, "mkdir", denied)
+    res = runner.invoke(app, ["init", str(tmp_path / "locked" / "proj")])
+    assert res.exit_code == 1 and "permission denied while creating the project folder" in res.output
+    assert "Traceback" not in res.output
+    from app.store.errors import DiskFullError, os_error
+
+    full = os_error(OSError(errno.ENOSPC, "No space left on device", "/x/y"), "writing y")
+    assert isinstance(full, DiskFullError) and str(full).startswith("disk full while writing y (/x/y)")
+    assert os_error(OSError(errno.ENOENT, "gone"), "reading") is None
+
+
+def test_a_newer_schema_is_refused(tmp_path):
+    Store.create(tmp_path / "p").close()
+    conn = sqlite3.connect(tmp_path / "p" / "project.db")
+    conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION + 1}")
+    conn.close()
+    with pytest.raises(SchemaTooNew, match="upgrade sfl"):
+        Store.open(tmp_path / "p")
+
+
+def test_project_names_and_paths_cannot_escape(tmp_path):
+    assert check_project_name("drive_07.v2") == "drive_07.v2"
+    for bad in ("..", ".", ".hidden", "a/b", "a\\b", "", "x" * 101, "name with space", "../etc"):
+        with pytest.raises(InvalidProjectPath):
+            check_project_name(bad)
+    assert project_dir_for_name(tmp_path, "demo") == tmp_path / "demo"
+    with pytest.raises(InvalidProjectPath):
+        project_dir_for_name(tmp_path, "../outside")
+    assert resolve_project_arg("demo", projects_dir=tmp_path) == tmp_path / "demo"
+    assert resolve_project_arg(str(tmp_path / "x" / "proj")) == tmp_path / "x" / "proj"
+    for bad in ("bad name", str(tmp_path / "x" / ".hidden"), " "):
+        with pytest.raises(InvalidProjectPath):
+            resolve_project_arg(bad)
+    root = tmp_path / "proj"
+    root.mkdir()
+    assert inside_project(root, "fits/000001/fit_000001.npz") == root.resolve() / "fits/000001/fit_000001.npz"
+    for bad in ("../x.npz", "fits/../../x.npz", "/etc/passwd"):
+        with pytest.raises(InvalidProjectPath):
+            inside_project(root, bad)
+    (root / "link").symlink_to(tmp_path)
+    with pytest.raises(InvalidProjectPath, match="outside the project"):
+        inside_project(root, "link/secret.npz")
+
+
+def test_list_pairs_pages_sorts_and_filters(store):
+    ids = _fill(store, 12)
+    for k, pid in enumerate(ids[:9]):
+        _fake_fit(store, pid, quality=(k * 7 % 9) / 100, epe=k / 10 if k % 2 == 0 else None)
+    _fake_fit(store, ids[9], quality=None, ok=False)
+    counts = store.status_counts()
+    assert counts == {"new": 2, "labelling": 0, "labelled": 9, "failed": 1, "accepted": 0, "rejected": 0}
+    assert list(counts) == list(PAIR_STATUSES)
+
+    worst_first = store.list_pairs(status="labelled", sort="quality", descending=True)
+    qualities = [r["quality"] for r in worst_first]
+    assert qualities == sorted(qualities, reverse=True) and len(qualities) == 9
+    best_first = store.list_pairs(sort="quality")
+    assert [r["quality"] for r in best_first[:9]] == sorted(qualities)
+    assert all(r["quality"] is None for r in best_first[9:])  # no value sorts last
+
+    page1 = store.list_pairs(limit=5)
+    page2 = store.list_pairs(limit=5, offset=5)
+    page3 = store.list_pairs(limit=5, offset=10)
+    assert [r["id"] for r in page1 + page2 + page3] == ids
+    assert store.count_pairs() == 12 and store.count_pairs(status=["new", "failed"]) == 3
+    assert {r["id"] for r in store.list_pairs(has_gt=True)} == set(ids[::2])
+    assert all(0.02 <= r["quality"] <= 0.05 for r in store.list_pairs(quality_min=0.02, quality_max=0.05))
+    row = page1[0]
+    assert {"id", "name", "status", "frame1", "frame2", "quality", "epe3d", "has_gt", "fit_id", "error"} <= set(row)
+    assert row["frame1"] == "000000" and row["frame2"] == "000001" and row["has_gt"] is True
+    failed = store.list_pairs(status="failed")[0]
+    assert failed["error"] == "scan file x is missing"
+    with pytest.raises(InvalidArgument, match="unknown sort key"):
+        store.list_pairs(sort="colour")
+    with pytest.raises(InvalidArgument, match="unknown pair status"):
+        store.list_pairs(status="done")
+
+
+def test_next_pair_to_review_is_the_worst_quality_first(store):
+    ids = _fill(store, 4)
+    for pid, q in zip(ids, (0.05, 0.30, 0.10, 0.20)):
+        _fake_fit(store, pid, q)
+    assert store.next_pair_to_review()["id"] == ids[1]
+    assert store.next_pair_to_review(after=ids[1])["id"] == ids[3]
+    store.add_reviews([ids[1]], "accept", reviewer="ana")
+    assert store.next_pair_to_review()["id"] == ids[3]
+    assert store.summary()["next_review"] == ids[3]
+
+
+def test_reviews_keep_history_and_the_latest_wins(store):
+    ids = _fill(store, 3)
+    _fake_fit(store, ids[0], 0.1)
+    _fake_fit(store, ids[1], 0.2)
+    store.add_reviews(ids[:2], "accept", reviewer="ana", note="looks right")
+    store.add_reviews([ids[0]], "reject", reviewer="bo", note="box too small")
+    assert store.get_pair(ids[0])["status"] == "rejected" and store.get_pair(ids[1])["status"] == "accepted"
+    history = store.list_reviews(ids[0])
+    assert [r["decision"] for r in history] == ["reject", "accept"] and history[0]["reviewer"] == "bo"
+    assert store.get_pair(ids[0])["review"]["note"] == "box too small"
+    # Accepting needs a fit; the whole call is refused and nothing is recorded.
+    with pytest.raises(ConflictError, match="no fit to accept"):
+        store.add_reviews([ids[1], ids[2]], "accept", reviewer="ana")
+    assert len(store.list_reviews()) == 3
+    store.add_reviews([ids[2]], "reject", reviewer="ana")
+    assert store.get_pair(ids[2])["status"] == "rejected"
+    with pytest.raises(PairNotFound):
+        store.add_reviews([999], "reject", reviewer="ana")
+    with pytest.raises(InvalidArgument):
+        store.add_reviews([ids[0]], "maybe", reviewer="ana")
+
+
+def test_summary_counts_and_means(store):
+    ids = _fill(store, 4, gt_every=1)
+    _fake_fit(store, ids[0], 0.1, epe=0.2)
+    _fake_fit(store, ids[1], 0.3, epe=0.4)
+    _fake_fit(store, ids[2], None, ok=False)
+    s = store.summary()
+    assert s["pairs"] == 4 and s["frames"] == 5 and s["fits"] == 3 and s["with_gt"] == 4
+    assert s["mean_quality"] == pytest.approx(0.2) and s["mean_epe3d"] == pytest.approx(0.3)
+    assert s["failed"] == 1 and s["failures"] == [{"pair_id": ids[2], "name": "p2", "error": "scan file x is missing"}]
+    json.dumps(s, allow_nan=False)
+
+
+def test_jobs_refuse_a_second_live_run_and_recover_a_dead_one(store):
+    ids = _fill(store, 3)
+    job = store.start_job("label", {"x": 1})
+    with pytest.raises(ProjectBusy, match="already running a label job"):
+        store.start_job("label", {})
+    fit = store.begin_fit(ids[0], job_id=job["id"], preset="fast")
+    assert store.get_pair(ids[0])["status"] == "labelling"
+    # Pretend the process died: a pid that cannot exist on this host.
+    with store.write() as db:
+        db.execute("UPDATE jobs SET pid = ? WHERE id = ?", [2**22 + 12345, job["id"]])
+    job2 = store.start_job("label", {})
+    assert store.get_job(job["id"])["state"] == "interrupted"
+    assert store.get_fit(fit["id"])["state"] == "interrupted"
+    assert store.get_pair(ids[0])["status"] == "new"
+    # A late result of the dead run's task is not recorded over the recovered state.
+    assert store.finish_fit(fit["id"], {"ok": True, "quality": 0.1}) is False
+    assert store.get_pair(ids[0])["status"] == "new" and store.get_pair(ids[0])["fit_id"] is None
+    store.request_cancel(job2["id"])
+    assert store.cancel_requested(job2["id"])
+    store.finish_job(job2["id"], "cancelled")
+    assert store.get_job(job2["id"])["state"] == "cancelled"
+
+
+def test_label_sets_are_created_once(store):
+    ids = _fill(store, 1)
+    fid = _fake_fit(store, ids[0], 0.1)
+    a = store.label_set(fit_id=fid, augment="paper", config={"x": 1.0}, seed=5, variants=3)
+    b = store.label_set(fit_id=fid, augment="paper", config={"x": 1.0}, seed=5, variants=3)
+    c = store.label_set(fit_id=fid, augment="paper", config={"x": 2.0}, seed=5, variants=3)
+    assert a["id"] == b["id"] != c["id"] and a["config"] == {"x": 1.0}
+
+
+def test_readers_are_not_blocked_by_a_writer_and_writers_queue(tmp_path):
+    Store.create(tmp_path / "p").close()
+    writer = Store.open(tmp_path / "p")
+    reader = Store.open(tmp_path / "p")
+    impatient = Store.open(tmp_path / "p", busy_timeout=0.2)
+    _fill(writer, 2)
+    entered, release = threading.Event(), threading.Event()
+
+    def hold():
+        with writer.write() as db:
+            db.execute("UPDATE pairs SET preset = 'kitti'")
+            entered.set()
+            release.wait(5)
+
+    t = threading.Thread(target=hold)
+    t.start()
+    assert entered.wait(5)
+    # The reader sees the last committed state while the write is open.
+    assert {r["preset"] for r in reader.list_pairs()} == {"fast"}
+    with pytest.raises(StoreBusy, match="locked by another writer"):
+        with impatient.write() as db:
+            db.execute("UPDATE pairs SET preset = 'nuscenes'")
+    release.set()
+    t.join()
+    assert {r["preset"] for r in reader.list_pairs()} == {"kitti"}
+    for s in (writer, reader, impatient):
+        s.close()
+
+
+def _labelled_project(tmp_path) -> Path:
+    root = tmp_path / "cli-proj"
+    with Store.create(root) as s:
+        ids = _fill(s, 3)
+        _fake_fit(s, ids[0], 0.2, epe=0.1)
+        _fake_fit(s, ids[1], 0.4)
+    return root
+
+
+def test_status_and_pairs_json_contract(tmp_path):
+    root = _labelled_project(tmp_path)
+    res = runner.invoke(app, ["status", str(root), "--json"])
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.output)
+    assert s["schema"] == "sfl.status" and s["schema_version"] == 1 and s["ok"] is True
+    assert s["db_schema_version"] == SCHEMA_VERSION
+    assert s["counts"]["labelled"] == 2 and s["counts"]["new"] == 1 and s["pairs"] == 3
+    assert s["next_review"] == 2 and s["mean_quality"] == pytest.approx(0.3)
+    res = runner.invoke(app, ["pairs", str(root), "--json", "--sort", "quality", "--desc"])
+    p = json.loads(res.output)
+    assert p["schema"] == "sfl.pairs" and p["total"] == 3
+    assert [r["id"] for r in p["pairs"]] == [2, 1, 3]
+    assert p["pairs"][1]["epe3d"] == pytest.approx(0.1) and p["pairs"][0]["epe3d"] is None
+    res = runner.invoke(app, ["pairs", str(root), "--status", "new"])
+    assert res.exit_code == 0 and "1 of 1 pairs (status new)" in res.output
+    res = runner.invoke(app, ["pairs", str(root), "--sort", "colour", "--json"])
+    assert res.exit_code == 2
+    err = json.loads(res.stdout.splitlines()[0])
+    assert err["ok"] is False and err["status"] == 2 and "unknown sort key" in err["error"]
+    res = runner.invoke(app, ["status", str(tmp_path / "missing")])
+    assert res.exit_code == 2 and "no sfl project" in res.output and "Traceback" not in res.output
+
+
+def test_init_review_and_status_text(tmp_path):
+    root = tmp_path / "fresh"
+    res = runner.invoke(app, ["init", str(root), "--json"])
+    assert res.exit_code == 0 and json.loads(res.output)["created"] is True
+    res = runner.invoke(app, ["init", str(root)])
+    assert res.exit_code == 0 and "already exists" in res.output
+    root = _labelled_project(tmp_path)
+    res = runner.invoke(app, ["review", str(root), "1-2", "accept", "--reviewer", "ana", "--note", "fine"])
+    assert res.exit_code == 0 and "accepted 2 pairs: 1, 2" in res.output
+    res = runner.invoke(app, ["review", str(root), "3", "accept"])
+    assert res.exit_code == 1 and "no fit to accept" in res.output
+    res = runner.invoke(app, ["review", str(root), "1", "perhaps"])
+    assert res.exit_code == 2 and "accept or reject" in res.output
+    res = runner.invoke(app, ["status", str(root)])
+    assert res.exit_code == 0 and "accepted 2" in res.output and "mean quality 0.300 m" in res.output
+
+
+def test_status_and_pairs_do_not_import_torch_or_open3d(tmp_path):
+    root = _labelled_project(tmp_path)
+    code = (
+        "import sys, time\n"
+        "t = time.perf_counter()\n"
+        "from typer.testing import CliRunner\n"
+        "from app.cli import app\n"
+        "r = CliRunner()\n"
+        f"for args in (['status', {str(root)!r}], ['status', {str(root)!r}, '--json'], ['pairs', {str(root)!r}],\n"
+        f"             ['pairs', {str(root)!r}, '--json'], ['label', '--help'], ['export', '--help']):\n"
+        "    res = r.invoke(app, args)\n"
+        "    assert res.exit_code == 0, (args, res.output)\n"
+        "print(','.join(m for m in ('torch', 'open3d', 'scipy.spatial') if m in sys.modules) or 'none')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip() == "none", out.stderr
