@@ -125,6 +125,7 @@ def estimate(
     motion0 = np.zeros((n_grid, 3))
     logits = np.full(n_grid, cfg.optimize.initial_logit)
     n_seeds = 0
+    seg = segments(prep.pc1, eps=cfg.anchors.segment_eps)
     if cfg.seeds:
         import open3d as o3d
 
@@ -133,7 +134,8 @@ def estimate(
         target_cloud.normals = o3d.utility.Vector3dVector(prep.normals2.astype(np.float64))
         sb, sm, _ = residual_seeds(prep.pc1, warped, index, cfg.anchors, tgt_normals=prep.normals2,
                                    tau=cfg.optimize.truncation, mix=cfg.optimize.point_to_point,
-                                   slack=cfg.optimize.tangential_slack, target_cloud=target_cloud, ego_T=ego0)
+                                   slack=cfg.optimize.tangential_slack, target_cloud=target_cloud, ego_T=ego0,
+                                   segment_labels=seg)
         n_seeds = len(sb)
         if n_seeds and n_grid:
             # A seed knows where an object is and how it moved; grid anchors over the same
@@ -170,7 +172,7 @@ def estimate(
     kept, tight, counts = select_boxes(nonground, res.boxes, res.motion_prob, cfg.keep, observed=observed)
     motion = res.motion.copy()
     motion[:, 1:3] = observed
-    grown = complete_boxes(prep.pc1, segments(prep.pc1, eps=cfg.anchors.segment_eps), res.boxes, kept,
+    grown = complete_boxes(prep.pc1, seg, res.boxes, kept,
                            min_share=cfg.keep.complete_share, max_size=cfg.keep.max_size)
     if kept.any():
         _, retight, _ = select_boxes(nonground, grown, res.motion_prob, cfg.keep, observed=observed)

@@ -184,3 +184,24 @@ def test_sparse_mass_on_real_kitti_scan(shared_data):
     assert hard.sum() > 1000
     np.testing.assert_allclose(mass, hard, atol=0.1 * hard.max())
     assert abs(mass.sum() - hard.sum()) < 0.05 * hard.sum()
+
+
+def test_gathered_variant_equals_sparse():
+    import numpy as np
+    import torch
+
+    from sfl_core.ops.membership import box_candidates, soft_membership_gathered, soft_membership_sparse
+
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-6, 6, size=(300, 3)).astype(np.float32)
+    boxes_np = np.array([[0, 0, 0, 4, 2, 1.5, 0.3], [3, -2, 0.5, 2, 1, 1, -1.0]])
+    cand = torch.as_tensor(box_candidates(pts, boxes_np, margin=1.0))
+    boxes = torch.tensor(boxes_np, dtype=torch.float32, requires_grad=True)
+    P = torch.as_tensor(pts)
+    ref = soft_membership_sparse(P, boxes, 4.0, cand)
+    pad = cand < 0
+    got = soft_membership_gathered(P[torch.where(pad, torch.zeros_like(cand), cand)], pad, boxes, 4.0)
+    torch.testing.assert_close(got, ref)
+    g_ref, = torch.autograd.grad(ref.sum(), boxes)
+    g_got, = torch.autograd.grad(got.sum(), boxes)
+    torch.testing.assert_close(g_got, g_ref)

@@ -224,6 +224,7 @@ def residual_seeds(
     max_points_per_seed: int = 128,
     target_cloud=None,
     ego_T: np.ndarray | None = None,
+    segment_labels: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Seed boxes on objects the ego motion does not explain, with their initial motion.
 
@@ -239,6 +240,7 @@ def residual_seeds(
     target_cloud: an open3d point cloud of the target with normals, for the per-seed ICP that
     refines the searched translation (coupled x-y and yaw); None skips the refinement.
     ego_T: (4,4) the ego transform that produced ``warped`` (to move box centres).
+    segment_labels: (n,) precomputed :func:`segments` of ``points`` (computed when None).
     Returns ``boxes (S,7)`` in the source frame, ``motions (S,3)`` ([yaw, tx, ty] of each seed
     after the ego warp, about its ego-moved centre, target frame) and ``gains (S,)`` (cost
     decrease, m), largest clusters first.
@@ -254,7 +256,7 @@ def residual_seeds(
     ids = ids[order][counts[order] >= config.seed_min_points][: config.max_seeds * 2]
     if len(ids) == 0:
         return empty
-    seg = segments(points, eps=config.segment_eps)
+    seg = segments(points, eps=config.segment_eps) if segment_labels is None else segment_labels
     rng = np.random.default_rng(0)
     taken = np.zeros(len(points), bool)
     boxes, trans, gains = [], [], []

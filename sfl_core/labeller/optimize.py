@@ -58,7 +58,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..ops.knn import NNIndex
-from ..ops.membership import box_candidates, soft_membership_sparse
+from ..ops.membership import box_candidates, soft_membership_gathered
 from ..ops.so3 import so3_exp_torch, yaw_rotation_torch
 
 ALPHA_RULES = ("fixed", "anneal", "paper", "official")
@@ -325,14 +325,17 @@ def optimize_motion(
             cand = torch.as_tensor(c_np)
             cand_valid = cand >= 0  # (K, P)
             cand_safe = torch.where(cand_valid, cand, torch.zeros_like(cand))
+            S_cand = S[cand_safe]  # (K, P, 3) source points of each box's candidates (constant)
+            NS_cand = NS[cand_safe]
         if K:
-            w = soft_membership_sparse(S, boxes, alpha, cand)  # (K, P)
+            w = soft_membership_gathered(S_cand, ~cand_valid, boxes, alpha)  # (K, P)
             ce = boxes[:, :3] @ Re.T + te  # (K, 3) ego-moved box centres
             Rz = yaw_rotation_torch(theta)  # (K, 3, 3)
             shift = torch.cat([tk, torch.zeros(K, 1, dtype=f32)], dim=1)  # (K, 3)
-            Sc = Se[cand_safe]  # (K, P, 3)
+            Sc = S_cand @ Re.T + te  # (K, P, 3) ego-warped candidates
             Sb = torch.einsum("kij,kpj->kpi", Rz, Sc - ce[:, None]) + (ce + shift)[:, None]  # (K, P, 3)
-            Nb = torch.einsum("kij,kpj->kpi", Rz, Ne[cand_safe])  # (K, P, 3)
+            Nc = NS_cand @ Re.T
+            Nb = torch.einsum("kij,kpj->kpi", Rz, Nc)  # (K, P, 3)
 
         if it % config.nn_every == 0 or new_candidates:
             with torch.no_grad():
@@ -355,7 +358,7 @@ def optimize_motion(
             Rz = yaw_rotation_torch(theta)
             shift = torch.cat([tk, torch.zeros(K, 1, dtype=f32)], dim=1)
             Sb = torch.einsum("kij,kpj->kpi", Rz, Sc - ce[:, None]) + (ce + shift)[:, None]
-            Nb = torch.einsum("kij,kpj->kpi", Rz, Ne[cand_safe])
+            Nb = torch.einsum("kij,kpj->kpi", Rz, Nc)
         with torch.no_grad():
             if it % config.nn_every == 0 or new_candidates:
                 if rev_tgt is not None:
@@ -373,10 +376,15 @@ def optimize_motion(
                     from scipy.spatial import cKDTree
                     rev_idx = torch.as_tensor(cKDTree(hard.numpy()).query(rev_tgt.numpy())[1])
 
-        d_bg = _robust(_pair_sq(Se, T[idx_bg], Ne, NT[idx_bg], wn2, mix, slack), tau)  # (n,)
+        if it % config.nn_every == 0 or new_candidates:
+            # Matched target points and normals stay fixed until the next refresh.
+            T_bg, NT_bg = T[idx_bg], NT[idx_bg]
+            if K and cand.numel():
+                T_fg, NT_fg = T[idx_fg], NT[idx_fg]
+        d_bg = _robust(_pair_sq(Se, T_bg, Ne, NT_bg, wn2, mix, slack), tau)  # (n,)
         P = torch.sigmoid(logit)  # (K,)
         if K and cand.numel():
-            d_fg = _robust(_pair_sq(Sb, T[idx_fg], Nb, NT[idx_fg], wn2, mix, slack), tau)  # (K, P)
+            d_fg = _robust(_pair_sq(Sb, T_fg, Nb, NT_fg, wn2, mix, slack), tau)  # (K, P)
             wp = w * P[:, None]  # (K, P)
             moving = torch.zeros(n, dtype=f32).index_add(0, cand_safe.flatten(), wp.flatten())
             static = torch.clamp(1.0 - moving, min=0.0)

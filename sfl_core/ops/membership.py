@@ -25,7 +25,7 @@ import torch
 
 from .boxes import _check_boxes, _check_margin, _check_points, _pairs
 
-__all__ = ["soft_membership_dense", "soft_membership_sparse", "box_candidates"]
+__all__ = ["soft_membership_dense", "soft_membership_sparse", "soft_membership_gathered", "box_candidates"]
 
 
 def _check_box_tensor(boxes) -> torch.Tensor:
@@ -116,6 +116,19 @@ def soft_membership_sparse(points, boxes: torch.Tensor, alpha, candidates: torch
     safe = torch.where(pad, torch.zeros_like(cand), cand)
     q = pts[safe] - boxes[:, None, :3]  # (K, P, 3)
     w = _membership(q, boxes, a)  # (K, P)
+    return torch.where(pad, torch.zeros_like(w), w)
+
+
+def soft_membership_gathered(gathered: torch.Tensor, pad: torch.Tensor, boxes: torch.Tensor, alpha) -> torch.Tensor:
+    """:func:`soft_membership_sparse` on candidate points already gathered (a hot-loop variant).
+
+    gathered: (K, P, 3) the candidate points of each box (any value in padded slots).
+    pad: (K, P) bool, True for padded slots (they get 0). boxes: (K, 7); alpha as above.
+    No input checks: callers validate once when they build ``gathered``.
+    Returns (K, P); equal to ``soft_membership_sparse(points, boxes, alpha, candidates)`` with
+    ``gathered = points[candidates]``.
+    """
+    w = _membership(gathered - boxes[:, None, :3], boxes, _as_alpha(alpha, boxes))
     return torch.where(pad, torch.zeros_like(w), w)
 
 
