@@ -41,9 +41,9 @@ class EgoInitConfig:
     """Coarse search over sideways translation (m): start, stop, step."""
     search_yaw_deg: tuple[float, float, float] = (-3.0, 3.0, 1.5)
     """Coarse search over yaw (degrees): start, stop, step."""
-    icp_distances: tuple[float, ...] = (1.0, 0.3, 0.1)
+    icp_distances: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1)
     """Correspondence distances (m) of the ICP stages, coarse to fine."""
-    icp_iterations: int = 20
+    icp_iterations: int = 30
     """Iterations per ICP stage."""
     normals_knn: int = 30
     """Neighbours for the target normals used by point-to-plane ICP."""
