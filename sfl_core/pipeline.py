@@ -22,7 +22,7 @@ from .labeller.distance import plane_residual
 from .labeller.ego import estimate_ego
 from .labeller.fit import MotionFit
 from .labeller.flow import (
-    assign_points, box_transforms, complete_boxes, observed_motion, rigid_flow, select_boxes,
+    assign_points, box_transforms, complete_boxes, observed_motion, rigid_flow, select_boxes, structure_share,
 )
 from .labeller.optimize import optimize_motion
 from .ops.boxes import bev_iou
@@ -169,13 +169,16 @@ def estimate(
     observed = observed_motion(prep.pc1, prep.normals1, res.boxes, box_T0, res.ego_T, lambda q: cost(q),
                                step=cfg.keep.observe_step, min_rise=cfg.keep.observe_rise,
                                min_mean_rise=cfg.keep.observe_mean_rise)
-    kept, tight, counts = select_boxes(nonground, res.boxes, res.motion_prob, cfg.keep, observed=observed)
+    structure = structure_share(prep.pc1, seg, res.boxes, max_extent=cfg.keep.structure_extent)
+    kept, tight, counts = select_boxes(nonground, res.boxes, res.motion_prob, cfg.keep, observed=observed,
+                                       structure=structure)
     motion = res.motion.copy()
     motion[:, 1:3] = observed
     grown = complete_boxes(prep.pc1, seg, res.boxes, kept,
                            min_share=cfg.keep.complete_share, max_size=cfg.keep.max_size)
     if kept.any():
-        _, retight, _ = select_boxes(nonground, grown, res.motion_prob, cfg.keep, observed=observed)
+        _, retight, _ = select_boxes(nonground, grown, res.motion_prob, cfg.keep, observed=observed,
+                                     structure=structure)
         tight[kept] = retight[kept]
     box_T = box_transforms(res.ego_T, res.boxes, motion)
     point_box = assign_points(pair.pc1, finite, ground1, tight, kept, margin=cfg.keep.assign_margin,

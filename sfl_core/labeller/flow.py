@@ -35,6 +35,10 @@ class KeepConfig:
     """Ground-labelled rows up to this far (m) below a kept box's bottom move with the box."""
     tighten_margin: float = 0.3
     """Candidate boxes are tightened over the points within this distance (m) of them."""
+    structure_extent: float = 15.0
+    """Connected pieces of the cloud larger than this (m, bird's-eye-view diagonal) are structure."""
+    max_structure_share: float = 0.5
+    """A box whose points are more than this share structure is not kept."""
     complete_share: float = 0.3
     """A connected piece of the cloud joins a kept box when this share of it lies in the box."""
     max_size: tuple[float, float, float] = (12.0, 3.5, 4.5)
@@ -122,6 +126,34 @@ def observed_motion(
     return out
 
 
+def structure_share(points: np.ndarray, segment: np.ndarray, boxes: np.ndarray, *, max_extent: float) -> np.ndarray:
+    """Share of each box's points that belong to large connected structures, ``(K,)``.
+
+    A piece of the cloud (``segment`` label) whose bird's-eye-view bounding-box diagonal exceeds
+    ``max_extent`` metres (a building front, a wall, a hedge) is not a vehicle; a box whose points
+    are mostly such pieces is matching repeated structure, not following an object.
+    points: (n,3) sampled source points, segment: (n,) labels (-1 = noise), boxes: (K,7).
+    """
+    K = len(boxes)
+    out = np.zeros(K)
+    ok = segment >= 0
+    if not ok.any() or K == 0:
+        return out
+    ids = segment[ok]
+    n_ids = int(ids.max()) + 1
+    lo = np.full((n_ids, 2), np.inf)
+    hi = np.full((n_ids, 2), -np.inf)
+    np.minimum.at(lo, ids, points[ok, :2])
+    np.maximum.at(hi, ids, points[ok, :2])
+    large = np.linalg.norm(hi - lo, axis=1) > max_extent  # (n_ids,)
+    in_large = np.zeros(len(points), bool)
+    in_large[ok] = large[ids]
+    pb = points_in_boxes(points.astype(np.float64), boxes)
+    for k in np.unique(pb[pb >= 0]):
+        out[k] = in_large[pb == k].mean()
+    return out
+
+
 def complete_boxes(
     points: np.ndarray, segment: np.ndarray, boxes: np.ndarray, kept: np.ndarray, *,
     min_share: float, max_size: tuple[float, float, float], margin: float = 0.3,
@@ -167,13 +199,15 @@ def complete_boxes(
 
 def select_boxes(
     points: np.ndarray, boxes: np.ndarray, motion_prob: np.ndarray, config: KeepConfig,
-    *, observed: np.ndarray | None = None,
+    *, observed: np.ndarray | None = None, structure: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Decide which boxes are kept; return ``(kept (K,) bool, tightened boxes (K,7), counts (K,))``.
 
     points: (N,3) finite non-ground source points at full resolution, source frame.
     observed: optional (K,2) output of :func:`observed_motion`; boxes whose observed motion is
     shorter than ``config.min_observed_motion`` are not kept.
+    structure: optional (K,) output of :func:`structure_share`; boxes above
+    ``config.max_structure_share`` are not kept.
     Counts are the points inside each (untightened) box, each point going to the nearest box
     centre.
     """
@@ -185,6 +219,8 @@ def select_boxes(
     cand = (motion_prob > config.keep_threshold) & (counts >= config.min_points)
     if observed is not None:
         cand &= np.linalg.norm(observed, axis=1) >= config.min_observed_motion
+    if structure is not None:
+        cand &= structure <= config.max_structure_share
     tight = tighten_boxes(points.astype(np.float64), pb, boxes, min_size=config.min_size)
     kept = np.zeros(K, bool)
     idx = np.flatnonzero(cand)
