@@ -1,0 +1,51 @@
+"""The web tool: ``create_app(settings)`` builds the FastAPI app (JSON API under ``/api``, pages,
+``static/``); its lifespan starts and stops the 3D viewer and the background jobs."""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
+
+from app.routes import ROUTERS
+from app.routes.deps import WebState
+from app.routes.errors import install_error_handlers
+from app.routes.pages import STATIC_DIR
+from app.settings import Settings
+from app.store import software_version
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The web tool for ``settings`` (default: :class:`Settings` from ``SFL_*`` variables).
+
+    Run it with one uvicorn worker and no reload (each copy would start its own viewer); see
+    :func:`app.serve.serve`.
+    """
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        state = WebState(settings)
+        state.start()
+        app.state.web = state
+        try:
+            yield
+        finally:
+            state.stop()
+
+    app = FastAPI(title="sfl", version=software_version(), lifespan=lifespan,
+                  description="Scene flow auto-labelling studio: projects, pairs, fits, reviews, label sets, jobs, exports.")
+    install_error_handlers(app)
+    for router in ROUTERS:
+        app.include_router(router)
+
+    @app.get("/api/health", tags=["health"])
+    def read_health() -> dict:
+        """``{"ok": true, "version", "viewer_port"}`` (viewer_port None when the viewer is off)."""
+        state = app.state.web
+        return {"ok": True, "version": software_version(),
+                "viewer_port": None if state.viewer is None else state.viewer.port}
+
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+    return app

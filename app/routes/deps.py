@@ -1,0 +1,128 @@
+"""What the routes share: the server's state (projects, viewer, jobs) and one store per request.
+
+Projects are addressed by bare name only: the folders of ``settings.project_paths`` by their folder
+name, then ``settings.projects_dir/NAME``. A name is checked before it touches the filesystem
+(:func:`app.projects.check_project_name`), so no request reaches outside those folders.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Iterator
+
+from fastapi import Depends, Path as PathParam, Request
+
+from app.projects import check_project_name, project_dir_for_name
+from app.settings import Settings
+from app.store import DB_NAME, InvalidArgument, ProjectNotFound, Store
+
+from .errors import ViewerOff
+
+if TYPE_CHECKING:
+    from app.jobs import WebJobs
+    from app.viewer import Viewer
+
+
+class ProjectRegistry:
+    """Which project folder a name means (explicit folders first, then the projects folder)."""
+
+    def __init__(self, projects_dir: Path, project_paths: tuple[Path, ...] = ()) -> None:
+        self.projects_dir = Path(projects_dir)
+        self.explicit: dict[str, Path] = {}
+        for path in project_paths:
+            path = Path(path)
+            name = check_project_name(path.resolve().name)
+            if name in self.explicit and self.explicit[name].resolve() != path.resolve():
+                raise InvalidArgument(
+                    f"two served projects are both named {name!r} ({self.explicit[name]} and {path}); "
+                    "rename one folder")
+            if not (path / DB_NAME).is_file():
+                raise ProjectNotFound(path)
+            self.explicit[name] = path
+
+    def path(self, name: str) -> Path:
+        """The folder of project ``name``: :class:`InvalidProjectPath` for a bad name,
+        :class:`ProjectNotFound` when there is no project of that name."""
+        check_project_name(name)
+        if name in self.explicit:
+            return self.explicit[name]
+        path = project_dir_for_name(self.projects_dir, name)
+        if not (path / DB_NAME).is_file():
+            raise ProjectNotFound(name, "")
+        return path
+
+    def names(self) -> list[str]:
+        """Every project served: the explicit ones, then those under the projects folder, by name."""
+        found = dict(self.explicit)
+        if self.projects_dir.is_dir():
+            for child in sorted(self.projects_dir.iterdir()):
+                if child.name not in found and (child / DB_NAME).is_file():
+                    try:
+                        found[check_project_name(child.name)] = child
+                    except InvalidArgument:
+                        continue
+        return list(found)
+
+
+class WebState:
+    """Everything one running web tool holds: settings, projects, the viewer, the jobs runner."""
+
+    def __init__(self, settings: Settings) -> None:
+        from app.jobs import WebJobs
+
+        self.settings = settings
+        self.projects = ProjectRegistry(settings.projects_dir, settings.project_paths)
+        self.viewer: Viewer | None = None
+        self.jobs: WebJobs = WebJobs(self)
+        self.lock = threading.Lock()
+
+    def start(self) -> None:
+        """Start the viewer (when enabled)."""
+        if self.settings.viewer:
+            from app.viewer import Viewer
+
+            s = self.settings
+            self.viewer = Viewer(host=s.host, port=s.viser_port, max_points=s.max_cloud_points,
+                                 flow_vectors=s.flow_vectors, preview_points=s.preview_points,
+                                 live_rate_hz=s.live_rate_hz)
+            self.viewer.start()
+            self.viewer.on_reoptimise = self.jobs.reoptimise_from_viewer
+
+    def stop(self) -> None:
+        """Cancel this server's running jobs, wait briefly for them, and stop the viewer."""
+        self.jobs.shutdown(timeout=10.0)
+        if self.viewer is not None:
+            self.viewer.stop()
+            self.viewer = None
+
+    def open_store(self, project: str) -> Store:
+        """A new store on project ``project`` (the caller closes it)."""
+        return Store.open(self.projects.path(project))
+
+    def need_viewer(self) -> "Viewer":
+        """The running viewer, or :class:`ViewerOff`."""
+        if self.viewer is None:
+            raise ViewerOff("the 3D viewer is not running (the server was started with the viewer off)")
+        return self.viewer
+
+
+def get_state(request: Request) -> WebState:
+    """The app's :class:`WebState` (set up by the lifespan)."""
+    return request.app.state.web
+
+
+def get_store(
+    state: Annotated[WebState, Depends(get_state)],
+    project: Annotated[str, PathParam(description="Project name (a folder name, no path).")],
+) -> Iterator[Store]:
+    """One store connection per request on the project named in the path; closed afterwards."""
+    store = state.open_store(project)
+    try:
+        yield store
+    finally:
+        store.close()
+
+
+StateDep = Annotated[WebState, Depends(get_state)]
+StoreDep = Annotated[Store, Depends(get_store)]

@@ -1,0 +1,126 @@
+"""One JSON error shape for every error the web tool returns: ``{"ok": false, "error": "...", "status": N}``.
+
+Store errors map to statuses by class (see :mod:`app.store.errors`): not found -> 404, invalid
+argument -> 422, conflict / busy project -> 409, disk full -> 507, database locked -> 503. Request
+validation errors become one sentence naming the field (422), so bad input never ends in a 500.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from app.store.errors import (
+    ConflictError,
+    DiskFullError,
+    ExportError,
+    InvalidArgument,
+    NotFoundError,
+    StoreBusy,
+    StoreError,
+    StorePermissionError,
+)
+
+log = logging.getLogger("sfl.web")
+
+
+class ErrorBody(BaseModel):
+    """What every error response holds."""
+
+    ok: bool = False
+    """Always false."""
+    error: str
+    """One sentence for a person."""
+    status: int
+    """The HTTP status, repeated."""
+
+
+ERROR_RESPONSES = {code: {"model": ErrorBody} for code in (404, 409, 422)}
+"""The ``responses=`` entry of routers, so /docs shows the error shape."""
+
+
+class ViewerOff(ConflictError):
+    """The route needs the 3D viewer, which this server was started without."""
+
+
+def error_response(status: int, message: str) -> JSONResponse:
+    """The one error shape, as a response."""
+    return JSONResponse({"ok": False, "error": message, "status": status}, status_code=status)
+
+
+def status_for(exc: BaseException) -> int:
+    """HTTP status of an error raised on purpose by the store, the jobs or the viewer."""
+    if isinstance(exc, NotFoundError) or isinstance(exc, FileNotFoundError):
+        return 404
+    if isinstance(exc, (InvalidArgument, ValueError)):
+        return 422
+    if isinstance(exc, (ConflictError, ExportError)):
+        return 409
+    if isinstance(exc, DiskFullError):
+        return 507
+    if isinstance(exc, StoreBusy):
+        return 503
+    if isinstance(exc, StorePermissionError):
+        return 403
+    return 500
+
+
+def _field(loc: tuple) -> str:
+    where = {"query": "query parameter", "path": "path parameter", "body": "field"}.get(str(loc[0]), str(loc[0]))
+    rest = ".".join(str(p) for p in loc[1:])
+    return f"{where} {rest!r}" if rest else ("the request body" if loc[0] == "body" else where)
+
+
+def validation_message(exc: RequestValidationError) -> str:
+    """One sentence per problem, e.g. ``field 'prob_noise': must be <= 0.3 (got 0.5)``."""
+    parts = []
+    for err in exc.errors()[:5]:
+        msg = str(err.get("msg", "is invalid"))
+        if msg.startswith("Input should be "):
+            msg = "must be " + msg[len("Input should be "):]
+        got = err.get("input")
+        shown = "" if err.get("type") == "missing" or isinstance(got, (dict, list)) else f" (got {got!r})"
+        parts.append(f"{_field(tuple(err.get('loc', ('body',))))}: {msg}{shown}")
+    return "; ".join(parts) or "the request is invalid"
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """Register the handlers that give every error the one shape."""
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        message = exc.detail if isinstance(exc.detail, str) else "request failed"
+        if exc.status_code == 404 and message == "Not Found":
+            message = f"no such route: {request.method} {request.url.path}"
+        elif exc.status_code == 405:
+            message = f"method {request.method} is not allowed on {request.url.path}"
+        return error_response(exc.status_code, message)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
+        return error_response(422, validation_message(exc))
+
+    @app.exception_handler(StoreError)
+    async def store_error(request: Request, exc: StoreError) -> JSONResponse:
+        status = status_for(exc)
+        if status == 500:
+            log.error("store error on %s %s: %s", request.method, request.url.path, exc)
+        return error_response(status, str(exc))
+
+    @app.exception_handler(ValueError)
+    async def value_error(request: Request, exc: ValueError) -> JSONResponse:
+        return error_response(422, str(exc))
+
+    @app.exception_handler(FileNotFoundError)
+    async def missing_file(request: Request, exc: FileNotFoundError) -> JSONResponse:
+        return error_response(404, str(exc))
+
+    @app.exception_handler(Exception)
+    async def internal(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("internal error on %s %s", request.method, request.url.path)
+        return error_response(500, f"internal error ({type(exc).__name__}: {exc})")

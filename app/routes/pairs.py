@@ -1,0 +1,68 @@
+"""``/api/projects/{project}/pairs``: listing (paging, sorting, filters), one pair, the review
+queue, and opening a pair in the 3D view."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Path, Query
+
+from app.queries import pair_page
+from app.store import SORT_KEYS
+
+from .deps import StateDep, StoreDep
+from .errors import ERROR_RESPONSES
+from .schemas import NextPair, PairPage
+
+router = APIRouter(prefix="/api/projects/{project}/pairs", tags=["pairs"], responses=ERROR_RESPONSES)
+
+PairId = Annotated[int, Path(ge=1, le=2**62, description="Pair id.")]
+SortKey = Literal[tuple(SORT_KEYS)]  # type: ignore[valid-type]
+
+
+@router.get("", response_model=PairPage)
+def read_pairs(
+    store: StoreDep,
+    status: Annotated[list[str] | None, Query(description="Keep these statuses (repeatable).")] = None,
+    sort: Annotated[SortKey, Query(description="Sort key.")] = "id",
+    desc: bool = False,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
+    has_gt: Annotated[bool | None, Query(description="Only pairs with (true) or without (false) ground truth.")] = None,
+    quality_min: float | None = None,
+    quality_max: float | None = None,
+    epe_min: float | None = None,
+    epe_max: float | None = None,
+    q: Annotated[str | None, Query(max_length=200, description="Substring of the pair name.")] = None,
+) -> dict:
+    """One page of pairs. Quality is a mean distance in metres (lower is better), so
+    ``sort=quality&desc=true`` lists the worst first; rows without a value come last."""
+    rows, total = pair_page(store, status=status, sort=sort, descending=desc, limit=limit, offset=offset,
+                            has_gt=has_gt, quality_min=quality_min, quality_max=quality_max, epe_min=epe_min,
+                            epe_max=epe_max, name=q)
+    return {"items": rows, "total": total, "limit": limit, "offset": offset, "sort": sort, "desc": desc}
+
+
+@router.get("/next", response_model=NextPair)
+def read_next_pair(store: StoreDep, after: Annotated[int | None, Query(ge=1)] = None) -> dict:
+    """The labelled, unreviewed pair with the worst quality score (pairs whose score could not be
+    computed first), skipping ``after`` (the pair on screen)."""
+    return {"pair": store.next_pair_to_review(after=after)}
+
+
+@router.get("/{pair_id}")
+def read_pair(store: StoreDep, pair_id: PairId) -> dict:
+    """One pair with its two frames, current fit (with GT metrics when the pair has ground truth)
+    and latest review."""
+    return store.get_pair(pair_id)
+
+
+@router.post("/{pair_id}/view")
+def view_pair(store: StoreDep, state: StateDep, pair_id: PairId) -> dict:
+    """Show the pair in the 3D view (every browser tab on the viewer follows): ``{"nodes",
+    "seconds", "preview", "viewer"}``."""
+    from app.viewer import load_pair_scene
+
+    viewer = state.need_viewer()
+    drawn = viewer.show_pair(load_pair_scene(store, pair_id))
+    return {**drawn, "viewer": viewer.info()}

@@ -1,0 +1,191 @@
+"""Request and response models of the JSON API (what /docs shows).
+
+Read models mirror the store's rows (:mod:`app.store.db` documents every key); extra keys the
+store adds later pass through unchanged.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from sfl_core.augment.config import SLIDER_LIMITS
+
+
+class _Row(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+class PairPublic(_Row):
+    """One pair in a listing."""
+
+    id: int
+    name: str
+    status: str
+    preset: str
+    flow_kind: str
+    has_gt: bool
+    frame1: str
+    frame2: str
+    fit_id: int | None = None
+    quality: float | None = Field(None, description="mean capped NN distance of the warped source to the target, m (lower is better)")
+    outlier_share: float | None = None
+    epe3d: float | None = Field(None, description="end-point error against ground truth, m (pairs with GT)")
+    error: str | None = None
+    updated_at: str
+
+
+class PairPage(BaseModel):
+    """One page of pairs and how many match the filters."""
+
+    items: list[PairPublic]
+    total: int
+    limit: int
+    offset: int
+    sort: str
+    desc: bool
+
+
+class NextPair(BaseModel):
+    """The pair a reviewer should look at next (None when the queue is empty)."""
+
+    pair: PairPublic | None
+
+
+class JobPublic(_Row):
+    """A job row plus what the page shows (see :meth:`app.jobs.WebJobs.describe`)."""
+
+    id: int
+    kind: str
+    task: str
+    state: str
+    params: dict[str, Any]
+    total: int
+    done: int
+    failed: int
+    cancel_requested: bool
+    message: str | None = None
+    progress: float
+    live: dict[str, Any] | None = None
+    error: str | None = None
+    started_at: str
+    updated_at: str
+    finished_at: str | None = None
+
+
+class ReviewCreate(BaseModel):
+    """An accept / reject decision on one pair."""
+
+    model_config = ConfigDict(extra="forbid")
+    decision: Literal["accept", "reject"]
+    reviewer: str = Field(..., min_length=1, max_length=100, description="who decided")
+    note: str = Field("", max_length=4000)
+
+
+class BulkReviewCreate(ReviewCreate):
+    """One decision for several pairs at once (all or none)."""
+
+    pair_ids: list[int] = Field(..., min_length=1, max_length=100_000)
+
+
+class ReviewPublic(_Row):
+    """A review row."""
+
+    id: int
+    pair_id: int
+    fit_id: int | None = None
+    decision: str
+    reviewer: str
+    note: str
+    created_at: str
+
+
+def _limit(key: str) -> float:
+    return float(SLIDER_LIMITS[key])
+
+
+class Sliders(BaseModel):
+    """The augmentation controls of the review view, with the review tool's ranges."""
+
+    model_config = ConfigDict(extra="forbid")
+    threshold: float = Field(0.8, ge=0.0, le=_limit("threshold"), description="motion threshold J, 0-1")
+    ego_rot_deg: float = Field(5.0, ge=0.0, le=_limit("ego_rot_deg"), description="ego rotation noise, degrees")
+    ego_trans_m: float = Field(0.2, ge=0.0, le=_limit("ego_trans_m"), description="ego translation noise, metres")
+    box_rot_deg: float = Field(5.0, ge=0.0, le=_limit("box_rot_deg"), description="box rotation noise, degrees")
+    box_trans_m: float = Field(0.5, ge=0.0, le=_limit("box_trans_m"), description="box translation noise, metres")
+    prob_noise: float = Field(0.1, ge=0.0, le=_limit("prob_noise"), description="noise on P_M")
+    seed: int = Field(0, ge=0, le=2**32 - 1)
+    variants: int = Field(60, ge=1, le=int(_limit("variants")), description="labels per pair")
+    variant: int = Field(0, ge=0, le=int(_limit("variants")) - 1, description="which variant the preview shows")
+
+    @model_validator(mode="after")
+    def _variant_below_count(self) -> "Sliders":
+        if self.variant >= self.variants:
+            raise ValueError(f"variant {self.variant} is not below variants ({self.variants}); variants are numbered from 0")
+        return self
+
+
+class PreviewResult(BaseModel):
+    """What one preview drew."""
+
+    model_config = ConfigDict(extra="allow")
+    n_points: int
+    n_dynamic_rows: int
+    n_dynamic_boxes: int
+    threshold: float
+    mean_flow_m: float
+    seconds: float
+    values: dict[str, Any]
+
+
+class LabelSetPublic(_Row):
+    """A label set row (augmentation config + seed + variant count, tied to a fit)."""
+
+    id: int
+    fit_id: int
+    augment: str
+    config: dict[str, Any]
+    seed: int
+    variants: int
+    created_at: str
+
+
+class LabelJobCreate(BaseModel):
+    """Start auto-labelling: the pending pairs (default) or the given ones."""
+
+    model_config = ConfigDict(extra="forbid")
+    preset: str | None = Field(None, description="labeller preset for every pair (default: each pair's own)")
+    pair_ids: list[int] | None = Field(None, min_length=1, max_length=100_000)
+    redo: bool = Field(False, description="also relabel pairs that already have a fit")
+
+
+class OptimiseCreate(BaseModel):
+    """Re-optimise one pair (streamed to the 3D view when it shows the pair)."""
+
+    model_config = ConfigDict(extra="forbid")
+    preset: str | None = None
+    iterations: int | None = Field(None, ge=1, le=5000, description="override of the optimiser's iteration count")
+
+
+class ExportCreate(BaseModel):
+    """Export reviewed pairs into ``PROJECT/exports/NAME``."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(..., min_length=1, max_length=100, description="folder name under the project's exports/")
+    approved_only: bool = True
+    variants: int = Field(1, ge=1, le=100)
+    augment: str = "paper"
+    points: int = Field(8192, ge=0, le=1_000_000)
+    format: Literal["npz", "kitti-sf"] = "npz"
+    seed: int = Field(0, ge=0, le=2**32 - 1)
+    overwrite: bool = False
+
+
+class DisplayUpdate(BaseModel):
+    """Display settings of the 3D view (any subset)."""
+
+    model_config = ConfigDict(extra="forbid")
+    point_size: float | None = Field(None, ge=0.01, le=0.5, description="metres")
+    colour_mode: Literal["layer", "EPE", "dynamic"] | None = None
+    layers: dict[Literal["source", "target", "warped", "boxes", "flow", "preview"], bool] | None = None

@@ -1,0 +1,158 @@
+// The review page: the 3D view (viser, in the frame) beside the pair's facts and the decisions.
+"use strict";
+
+const project = projectFromPath();
+const pairId = Number(location.pathname.split("/").pop());
+const base = `/api/projects/${encodeURIComponent(project)}`;
+const historyKey = `sfl-history-${project}`;
+let pair = null;
+let jobTimer = null;
+
+function dl(id, rows) {
+  document.getElementById(id).replaceChildren(...rows.flatMap(([k, v]) => [el("dt", {}, k), el("dd", {}, v)]));
+}
+
+function pairUrl(id) { return `/projects/${encodeURIComponent(project)}/pairs/${id}`; }
+
+function visited() { return JSON.parse(sessionStorage.getItem(historyKey) || "[]"); }
+
+function goTo(id) {
+  const h = visited();
+  if (h[h.length - 1] !== pairId) h.push(pairId);
+  sessionStorage.setItem(historyKey, JSON.stringify(h.slice(-200)));
+  location.href = pairUrl(id);
+}
+
+async function goNext() {
+  try {
+    const { pair: nxt } = await api("GET", `${base}/pairs/next?after=${pairId}`);
+    if (nxt) goTo(nxt.id); else showNotice("No other labelled pair is waiting for review.");
+  } catch (e) { showError(e.message); }
+}
+
+async function goPrevious() {
+  const h = visited();
+  while (h.length && h[h.length - 1] === pairId) h.pop();
+  if (h.length) {
+    const id = h.pop();
+    sessionStorage.setItem(historyKey, JSON.stringify(h));
+    location.href = pairUrl(id);
+    return;
+  }
+  try {
+    const { reviews } = await api("GET", `${base}/reviews?limit=5`);
+    const other = reviews.find((r) => r.pair_id !== pairId);
+    if (other) location.href = pairUrl(other.pair_id); else showNotice("No previous pair.");
+  } catch (e) { showError(e.message); }
+}
+
+async function decide(decision) {
+  const reviewer = document.getElementById("reviewer").value.trim();
+  if (!reviewer) { showError("Enter your name as reviewer first."); document.getElementById("reviewer").focus(); return; }
+  localStorage.setItem("sfl-reviewer", reviewer);
+  try {
+    const res = await api("POST", `${base}/pairs/${pairId}/reviews`,
+      { decision, reviewer, note: document.getElementById("note").value });
+    showError("");
+    showNotice(`${decision === "accept" ? "Accepted" : "Rejected"} pair ${pairId}.`);
+    document.body.dataset.decision = decision;
+    render(res.pair);
+    if (document.getElementById("advance").checked && res.next) setTimeout(() => goTo(res.next.id), 400);
+  } catch (e) { showError(e.message); }
+}
+
+function render(p) {
+  pair = p;
+  document.title = `sfl · ${p.name}`;
+  document.getElementById("title").textContent = `${p.name} (pair ${p.id})`;
+  const status = document.getElementById("status");
+  status.textContent = p.status;
+  status.className = `badge ${p.status}`;
+  const f1 = p.frames[0], f2 = p.frames[1];
+  dl("meta", [
+    ["source", `${f1.name} (${f1.n_points ?? "?"} pts)`], ["target", `${f2.name} (${f2.n_points ?? "?"} pts)`],
+    ["file", p.pair_path || f1.path], ["format", p.pair_format || f1.format], ["flow", p.flow_kind],
+    ["preset", p.preset], ["updated", (p.updated_at || "").replace("T", " ").slice(0, 19)],
+  ]);
+  const fit = p.fit;
+  dl("fit", fit ? [
+    ["fit", `#${fit.id} (${fit.state})`], ["preset", fit.preset], ["final loss", fmt(fit.final_loss, 4)],
+    ["boxes", `${fit.n_boxes ?? "–"} (${fit.n_kept ?? "–"} kept)`], ["moving rows", fit.n_dynamic ?? "–"],
+    ["time", fit.seconds === null ? "–" : `${fmt(fit.seconds, 1)} s`], ["finished", (fit.finished_at || "").replace("T", " ").slice(0, 19)],
+  ] : [["fit", "none yet (auto-label the project or re-optimise)"]]);
+  const m = (fit && fit.metrics) || {};
+  const rows = [["quality", `${fmt(p.quality)} m (mean distance, lower is better)`],
+    ["outliers", p.outlier_share === null ? "–" : `${fmt(100 * p.outlier_share, 1)} % over 0.3 m`]];
+  if (p.has_gt) {
+    rows.push(["EPE3D", `${fmt(p.epe3d)} m`], ["Acc3D strict", fmt(m.acc3d_strict)], ["Acc3D relax", fmt(m.acc3d_relax)],
+      ["outliers (GT)", fmt(m.outliers)], ["EPE dynamic", fmt(m.epe_dynamic)], ["EPE static", fmt(m.epe_static)], ["EPE three-way", fmt(m.epe_threeway)]);
+  } else rows.push(["ground truth", "none"]);
+  dl("scores", rows);
+  const r = p.review;
+  document.getElementById("last-review").textContent = r
+    ? `last decision: ${r.decision} by ${r.reviewer} at ${r.created_at.replace("T", " ").slice(0, 19)}${r.note ? " · " + r.note : ""}` : "not reviewed yet";
+  document.getElementById("accept").disabled = !p.fit_id || p.status === "labelling";
+  document.getElementById("reject").disabled = p.status === "labelling";
+}
+
+async function watchJob(jobId) {
+  clearInterval(jobTimer);
+  const box = document.getElementById("job");
+  const tick = async () => {
+    try {
+      const job = await api("GET", `${base}/jobs/${jobId}`);
+      box.replaceChildren(jobRow(job, async (j) => { await api("POST", `${base}/jobs/${j.id}/cancel`); }));
+      if (job.state !== "running") {
+        clearInterval(jobTimer);
+        document.getElementById("reoptimise").disabled = false;
+        render(await api("GET", `${base}/pairs/${pairId}`));
+      }
+    } catch (e) { clearInterval(jobTimer); showError(e.message); }
+  };
+  await tick();
+  jobTimer = setInterval(tick, 500);
+}
+
+async function reoptimise() {
+  try {
+    document.getElementById("reoptimise").disabled = true;
+    const job = await api("POST", `${base}/pairs/${pairId}/fits`, {});
+    await watchJob(job.id);
+  } catch (e) { document.getElementById("reoptimise").disabled = false; showError(e.message); }
+}
+
+async function resumeJobs() {
+  const { jobs } = await api("GET", `${base}/jobs?state=running&limit=20`);
+  const mine = jobs.find((j) => j.task === "optimise" && (j.params.pairs || []).includes(pairId));
+  if (mine) { document.getElementById("reoptimise").disabled = true; await watchJob(mine.id); }
+}
+
+function onKey(e) {
+  if (e.target.closest("input, textarea, select") || e.ctrlKey || e.metaKey || e.altKey) return;
+  const action = { a: () => decide("accept"), r: () => decide("reject"), n: goNext, p: goPrevious }[e.key];
+  if (action) { e.preventDefault(); action(); }
+}
+
+(async () => {
+  document.getElementById("back").href = `/projects/${encodeURIComponent(project)}`;
+  document.getElementById("back").textContent = project;
+  document.getElementById("reviewer").value = localStorage.getItem("sfl-reviewer") || "";
+  document.getElementById("accept").addEventListener("click", () => decide("accept"));
+  document.getElementById("reject").addEventListener("click", () => decide("reject"));
+  document.getElementById("next").addEventListener("click", goNext);
+  document.getElementById("prev").addEventListener("click", goPrevious);
+  document.getElementById("reoptimise").addEventListener("click", reoptimise);
+  document.addEventListener("keydown", onKey);
+  try {
+    render(await api("GET", `${base}/pairs/${pairId}`));
+    const viewer = await api("GET", "/api/viewer");
+    if (viewer.running) {
+      await api("POST", `${base}/pairs/${pairId}/view`);
+      document.getElementById("viewer").src = `${location.protocol}//${location.hostname}:${viewer.port}/`;
+    } else {
+      document.getElementById("viewer").srcdoc = "<p style='font:14px sans-serif;padding:20px'>The 3D viewer is off on this server.</p>";
+    }
+    await resumeJobs();
+    document.body.dataset.ready = "1";
+  } catch (e) { showError(e.message); }
+})();

@@ -1,0 +1,405 @@
+"""The JSON API through TestClient: every route, the one error shape, bad input, jobs."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from web_helpers import make_project
+
+from app.main import create_app
+from app.settings import Settings
+from app.store import Store
+
+
+@pytest.fixture(scope="module")
+def template(tmp_path_factory) -> Path:
+    """A projects folder with project ``demo``: 3 tiny pairs, pairs 1 and 2 with oracle fits."""
+    projects = tmp_path_factory.mktemp("tpl") / "projects"
+    make_project(projects, "demo", n_pairs=3, labelled=2)
+    return projects
+
+
+@pytest.fixture
+def projects(template, tmp_path) -> Path:
+    """A fresh copy of the template projects folder for one test."""
+    out = tmp_path / "projects"
+    shutil.copytree(template, out)
+    return out
+
+
+def _app(projects: Path, **kw):
+    return create_app(Settings(projects_dir=projects, viser_port=0, label_engine="inline", label_workers=1, **kw))
+
+
+@pytest.fixture
+def client(projects):
+    with TestClient(_app(projects)) as c:
+        yield c
+
+
+def _error(res, status: int) -> str:
+    assert res.status_code == status, res.text
+    body = res.json()
+    assert body["ok"] is False and body["status"] == status and isinstance(body["error"], str) and body["error"]
+    assert set(body) == {"ok", "error", "status"}
+    return body["error"]
+
+
+def _wait_job(client, job_id: int, project: str = "demo", timeout: float = 60.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job = client.get(f"/api/projects/{project}/jobs/{job_id}").json()
+        if job["state"] != "running":
+            return job
+        time.sleep(0.05)
+    raise AssertionError(f"job {job_id} still running after {timeout} s")
+
+
+def test_every_api_route_has_a_docstring_and_is_in_the_openapi_schema(client):
+    schema = client.get("/openapi.json").json()
+    documented = {(path, method.upper()) for path, ops in schema["paths"].items() for method in ops}
+    from app.routes import ROUTERS
+
+    routes = [r for router in ROUTERS for r in router.routes] + list(client.app.routes)
+    api_routes = [r for r in routes if getattr(r, "path", "").startswith("/api")]
+    assert len(api_routes) == 26
+    for route in api_routes:
+        assert route.endpoint.__doc__, f"{route.path} has no docstring"
+        for method in route.methods - {"HEAD"}:
+            assert (route.path, method) in documented, (route.path, method)
+    assert client.get("/docs").status_code == 200
+
+
+def test_health_projects_and_summary(client):
+    health = client.get("/api/health").json()
+    assert health["ok"] and health["viewer_port"] > 0
+    listed = client.get("/api/projects").json()["projects"]
+    assert [p["name"] for p in listed] == ["demo"]
+    assert listed[0]["counts"]["labelled"] == 2 and listed[0]["counts"]["new"] == 1 and listed[0]["pairs"] == 3
+    s = client.get("/api/projects/demo").json()
+    assert s["pairs"] == 3 and s["with_gt"] == 3 and s["counts"]["labelled"] == 2
+    assert s["viewer"]["port"] == health["viewer_port"] and s["jobs_running"] == []
+    worst = max(client.get("/api/projects/demo/pairs").json()["items"][:2], key=lambda r: r["quality"])
+    assert s["next_review"] == worst["id"]
+
+
+def test_pairs_paging_sorting_and_filters(client):
+    base = "/api/projects/demo/pairs"
+    page = client.get(base, params={"sort": "quality", "desc": True}).json()
+    q = [r["quality"] for r in page["items"]]
+    assert page["total"] == 3 and q[2] is None and q[0] > q[1]  # worst first, unscored last
+    assert client.get(base, params={"sort": "quality"}).json()["items"][0]["quality"] == q[1]
+    first = client.get(base, params={"limit": 2, "offset": 0}).json()
+    second = client.get(base, params={"limit": 2, "offset": 2}).json()
+    assert [r["id"] for r in first["items"]] == [1, 2] and [r["id"] for r in second["items"]] == [3]
+    assert first["total"] == second["total"] == 3
+    assert [r["id"] for r in client.get(base, params={"status": "new"}).json()["items"]] == [3]
+    both = client.get(base, params=[("status", "new"), ("status", "labelled")]).json()
+    assert both["total"] == 3
+    epe = sorted(r["epe3d"] for r in page["items"] if r["epe3d"] is not None)
+    cut = client.get(base, params={"epe_max": (epe[0] + epe[1]) / 2}).json()
+    assert [r["epe3d"] for r in cut["items"]] == [epe[0]]
+    assert client.get(base, params={"has_gt": False}).json()["total"] == 0
+    assert client.get(base, params={"quality_max": 1e-6}).json()["total"] == 0
+    assert [r["name"] for r in client.get(base, params={"q": "001"}).json()["items"]] == ["pair_001"]
+    assert client.get(base, params={"q": "%"}).json()["total"] == 0  # LIKE wildcards are literal
+    by_epe = client.get(base, params={"sort": "epe", "desc": True}).json()["items"]
+    assert by_epe[0]["epe3d"] == epe[-1]
+
+
+def test_one_pair_and_its_fits(client):
+    pair = client.get("/api/projects/demo/pairs/1").json()
+    assert pair["id"] == 1 and pair["fit"]["state"] == "ok" and len(pair["frames"]) == 2 and pair["review"] is None
+    assert pair["fit"]["metrics"]["epe3d"] == pytest.approx(pair["epe3d"])
+    fits = client.get("/api/projects/demo/pairs/1/fits").json()["fits"]
+    assert [f["id"] for f in fits] == [pair["fit_id"]]
+    fit = client.get(f"/api/projects/demo/pairs/1/fits/{fits[0]['id']}").json()
+    assert len(fit["summary"]["boxes"]) == fit["n_boxes"] and np.array(fit["summary"]["ego_T"]).shape == (4, 4)
+    assert client.get(f"/api/projects/demo/pairs/1/fits/{fits[0]['id']}", params={"arrays": False}).json()["summary"] is None
+    _error(client.get(f"/api/projects/demo/pairs/2/fits/{fits[0]['id']}"), 404)  # another pair's fit
+    assert client.get("/api/projects/demo/pairs/3/fits").json()["fits"] == []
+
+
+@pytest.mark.parametrize("url, status", [
+    ("/api/projects/nope", 404),
+    ("/api/projects/nope/pairs", 404),
+    ("/api/projects/.hidden/pairs", 422),
+    ("/api/projects/..%2F..%2Fetc/pairs", 404),
+    ("/api/projects/%2E%2E/pairs", 422),
+    ("/api/projects/demo%2F..%2Fdemo/pairs", 404),
+    ("/api/projects/demo/pairs/99", 404),
+    ("/api/projects/demo/pairs/abc", 422),
+    ("/api/projects/demo/pairs/0", 422),
+    ("/api/projects/demo/pairs?sort=bogus", 422),
+    ("/api/projects/demo/pairs?limit=0", 422),
+    ("/api/projects/demo/pairs?limit=100000", 422),
+    ("/api/projects/demo/pairs?status=bogus", 422),
+    ("/api/projects/demo/pairs?quality_max=nan", 422),
+    ("/api/projects/demo/pairs/1/fits/999", 404),
+    ("/api/projects/demo/jobs/999", 404),
+    ("/api/projects/demo/exports/999", 404),
+    ("/api/projects/demo/label-sets/999", 404),
+    ("/api/projects/demo/pairs/99/reviews", 404),
+    ("/api/nothing-here", 404),
+])
+def test_bad_reads_get_one_error_shape(client, url, status):
+    _error(client.get(url), status)
+
+
+def test_bad_writes_get_clear_messages(client):
+    assert "method DELETE" in _error(client.delete("/api/projects/demo/pairs/1"), 405)
+    assert "decision" in _error(client.post("/api/projects/demo/pairs/1/reviews",
+                                            json={"decision": "maybe", "reviewer": "ann"}), 422)
+    assert "reviewer" in _error(client.post("/api/projects/demo/pairs/1/reviews", json={"decision": "accept"}), 422)
+    assert "reviewer" in _error(client.post("/api/projects/demo/pairs/1/reviews",
+                                            json={"decision": "accept", "reviewer": "   "}), 422)
+    _error(client.post("/api/projects/demo/pairs/1/reviews", content=b"{not json",
+                       headers={"Content-Type": "application/json"}), 422)
+    assert "no fit" in _error(client.post("/api/projects/demo/pairs/3/reviews",
+                                          json={"decision": "accept", "reviewer": "ann"}), 409)
+    _error(client.post("/api/projects/demo/jobs/label", json={"preset": "nope"}), 422)
+    _error(client.post("/api/projects/demo/pairs/1/fits", json={"iterations": 0}), 422)
+    _error(client.post("/api/projects/demo/jobs/label", json={"pair_ids": [99]}), 404)
+
+
+@pytest.mark.parametrize("field, value", [
+    ("threshold", 1.5), ("threshold", -0.1), ("ego_rot_deg", 10.5), ("ego_trans_m", 1.01), ("box_rot_deg", 16),
+    ("box_trans_m", 2.5), ("prob_noise", 0.31), ("variants", 0), ("variants", 101), ("seed", -1), ("seed", 1.5),
+    ("variant", 100), ("unknown_slider", 1),
+])
+def test_out_of_range_sliders_are_refused_naming_the_slider(client, field, value):
+    for url in ("/api/projects/demo/pairs/1/label-sets/preview", "/api/projects/demo/pairs/1/label-sets"):
+        assert field in _error(client.post(url, json={field: value}), 422)
+
+
+def test_preview_and_label_sets(client):
+    base = "/api/projects/demo/pairs/1/label-sets"
+    calm = client.post(f"{base}/preview", json={"prob_noise": 0.0, "threshold": 0.5}).json()
+    assert calm["n_points"] == 8192 and calm["values"]["threshold"] == 0.5
+    viewer = client.get("/api/viewer").json()
+    assert viewer["pair"]["pair_id"] == 1 and "/pair/preview" in viewer["nodes"]
+    assert viewer["sliders"]["threshold"] == 0.5 and viewer["sliders"]["prob_noise"] == 0.0
+    # With J above every P*_M no box is dynamic; at J = 0 every box holding points is.
+    none = client.post(f"{base}/preview", json={"threshold": 1.0, "prob_noise": 0.0}).json()
+    every = client.post(f"{base}/preview", json={"threshold": 0.0}).json()
+    assert none["n_dynamic_rows"] == 0 and every["n_dynamic_rows"] > 0
+    made = client.post(base, json={"seed": 3, "variants": 7, "prob_noise": 0.2})
+    assert made.status_code == 201
+    row = made.json()
+    assert row["seed"] == 3 and row["variants"] == 7 and row["config"]["prob_noise"] == 0.2 and row["augment"] == "sliders"
+    assert client.post(base, json={"seed": 3, "variants": 7, "prob_noise": 0.2}).json()["id"] == row["id"]
+    assert client.get(f"/api/projects/demo/label-sets/{row['id']}").json()["config"] == row["config"]
+    assert "not below variants" in _error(client.post(f"{base}/preview", json={"variants": 5, "variant": 5}), 422)
+    assert "no fit" in _error(client.post("/api/projects/demo/pairs/3/label-sets", json={}), 409)
+    assert "labelled pair" in _error(client.post("/api/projects/demo/pairs/3/label-sets/preview", json={}), 422)
+
+
+def test_view_and_display(client):
+    drawn = client.post("/api/projects/demo/pairs/2/view").json()
+    assert {"/pair/source", "/pair/target", "/pair/warped", "/pair/boxes", "/pair/flow", "/pair/preview"} <= set(drawn["nodes"])
+    assert drawn["viewer"]["pair"]["pair_id"] == 2 and drawn["viewer"]["pair"]["has_gt"] is True
+    shown = client.put("/api/viewer/display", json={"point_size": 0.2, "colour_mode": "EPE",
+                                                    "layers": {"flow": False}}).json()
+    assert shown["point_size"] == 0.2 and shown["colour_mode"] == "EPE" and shown["layers"]["flow"] is False
+    assert shown["layers"]["source"] is True
+    _error(client.put("/api/viewer/display", json={"point_size": 5}), 422)
+    _error(client.put("/api/viewer/display", json={"layers": {"nope": True}}), 422)
+    _error(client.put("/api/viewer/display", json={"colour_mode": "rainbow"}), 422)
+    unlabelled = client.post("/api/projects/demo/pairs/3/view").json()
+    assert set(unlabelled["nodes"]) == {"/pair/source", "/pair/target"}
+    assert "ground truth and a fit" in _error(client.put("/api/viewer/display", json={"colour_mode": "EPE"}), 422)
+
+
+def test_reviews_save_at_once_and_the_queue_is_worst_first(client, projects):
+    items = client.get("/api/projects/demo/pairs", params={"sort": "quality", "desc": True}).json()["items"]
+    worst, better = items[0]["id"], items[1]["id"]
+    assert client.get("/api/projects/demo/pairs/next").json()["pair"]["id"] == worst
+    assert client.get("/api/projects/demo/pairs/next", params={"after": worst}).json()["pair"]["id"] == better
+    res = client.post(f"/api/projects/demo/pairs/{worst}/reviews", json={"decision": "accept", "reviewer": "ann", "note": "ok"})
+    assert res.status_code == 201
+    body = res.json()
+    assert body["pair"]["status"] == "accepted" and body["review"]["reviewer"] == "ann" and body["next"]["id"] == better
+    with Store.open(projects / "demo") as store:  # saved in the store, not just answered
+        assert store.get_pair(worst)["status"] == "accepted"
+    client.post(f"/api/projects/demo/pairs/{worst}/reviews", json={"decision": "reject", "reviewer": "bob"})
+    history = client.get(f"/api/projects/demo/pairs/{worst}/reviews").json()["reviews"]
+    assert [r["decision"] for r in history] == ["reject", "accept"]
+    assert client.get(f"/api/projects/demo/pairs/{worst}").json()["status"] == "rejected"
+    assert client.get("/api/projects/demo/pairs/next").json()["pair"]["id"] == better
+    bulk = client.post("/api/projects/demo/reviews", json={"pair_ids": [1, 2], "decision": "accept", "reviewer": "cy"})
+    assert bulk.status_code == 201 and len(bulk.json()["reviews"]) == 2
+    assert client.get("/api/projects/demo/pairs/next").json()["pair"] is None
+    assert len(client.get("/api/projects/demo/reviews").json()["reviews"]) == 4
+    _error(client.post("/api/projects/demo/reviews", json={"pair_ids": [1, 3], "decision": "accept", "reviewer": "cy"}), 409)
+    assert client.get("/api/projects/demo/pairs/3").json()["status"] == "new"  # all or none
+
+
+def test_export_from_the_api_writes_the_files(client, projects):
+    assert "no accepted pairs" in _error(client.post("/api/projects/demo/exports", json={"name": "x"}), 409)
+    client.post("/api/projects/demo/pairs/1/reviews", json={"decision": "accept", "reviewer": "ann"})
+    for bad in ("../escape", "a/b", ".hidden", "", "x" * 101):
+        _error(client.post("/api/projects/demo/exports", json={"name": bad}), 422)
+    _error(client.post("/api/projects/demo/exports", json={"name": "ok", "format": "zip"}), 422)
+    _error(client.post("/api/projects/demo/exports", json={"name": "ok", "augment": "nope"}), 422)
+    res = client.post("/api/projects/demo/exports", json={"name": "first", "variants": 2, "points": 512})
+    assert res.status_code == 202 and res.json()["task"] == "export"
+    job = _wait_job(client, res.json()["id"])
+    assert job["state"] == "done" and job["progress"] == 1.0 and job["done"] == 1
+    out = projects / "demo" / "exports" / "first"
+    assert sorted(p.name for p in out.iterdir()) == ["000001_000.npz", "000001_001.npz", "manifest.json"]
+    with np.load(out / "000001_001.npz") as z:
+        assert z["pc1"].shape == (512, 3) and np.array_equal(z["flow"], z["pc2"] - z["pc1"])
+    exports = client.get("/api/projects/demo/exports").json()["exports"]
+    assert len(exports) == 1 and exports[0]["n_samples"] == 2 and exports[0]["path"] == str(out.resolve())
+    assert client.get(f"/api/projects/demo/exports/{exports[0]['id']}").json()["n_pairs"] == 1
+    assert "already exists" in _error(client.post("/api/projects/demo/exports", json={"name": "first"}), 409)
+    again = client.post("/api/projects/demo/exports", json={"name": "first", "overwrite": True})
+    assert _wait_job(client, again.json()["id"])["state"] == "done"
+
+
+def test_optimise_job_records_a_new_fit_and_cancel(client, projects):
+    old = client.get("/api/projects/demo/pairs/1").json()["fit_id"]
+    res = client.post("/api/projects/demo/pairs/1/fits", json={"iterations": 6})
+    assert res.status_code == 202
+    job = _wait_job(client, res.json()["id"])
+    assert job["state"] == "done" and job["task"] == "optimise" and job["kind"] == "label" and job["progress"] == 1.0
+    assert job["live"]["iteration"] == 5 and job["live"]["iterations"] == 6
+    pair = client.get("/api/projects/demo/pairs/1").json()
+    assert pair["fit_id"] == job["live"]["fit_id"] != old and pair["fit"]["config"]["optimize"]["iterations"] == 6
+    assert pair["status"] == "labelled" and pair["fit"]["epe3d"] is not None
+    assert "not running" in _error(client.post(f"/api/projects/demo/jobs/{job['id']}/cancel"), 409)
+
+    # A long run is listed as running (from the store) and stops when cancelled.
+    res = client.post("/api/projects/demo/pairs/2/fits", json={"iterations": 5000})
+    job_id = res.json()["id"]
+    running = client.get("/api/projects/demo/jobs", params={"state": "running"}).json()["jobs"]
+    assert [j["id"] for j in running] == [job_id]
+    assert "already running" in _error(client.post("/api/projects/demo/pairs/1/fits", json={"iterations": 5}), 409)
+    assert client.post(f"/api/projects/demo/jobs/{job_id}/cancel").json()["cancel_requested"] is True
+    done = _wait_job(client, job_id)
+    assert done["state"] == "cancelled"
+    after = client.get("/api/projects/demo/pairs/2").json()
+    assert after["status"] == "labelled" and after["fit"]["state"] == "ok"  # keeps its earlier fit
+    fits = client.get("/api/projects/demo/pairs/2/fits").json()["fits"]
+    assert fits[0]["state"] == "interrupted" and fits[1]["id"] == after["fit_id"]
+    _error(client.post("/api/projects/demo/jobs/999/cancel"), 404)
+
+
+def test_label_job_labels_the_pending_pair(client):
+    res = client.post("/api/projects/demo/jobs/label", json={})
+    assert res.status_code == 202 and res.json()["task"] == "label"
+    job = _wait_job(client, res.json()["id"], timeout=120)
+    assert job["state"] == "done" and (job["total"], job["done"]) == (1, 1)
+    pair = client.get("/api/projects/demo/pairs/3").json()
+    assert pair["status"] == "labelled" and pair["quality"] is not None
+    nothing = _wait_job(client, client.post("/api/projects/demo/jobs/label").json()["id"])
+    assert nothing["state"] == "done" and nothing["total"] == 0
+
+
+def test_viewer_off_still_serves_the_api(projects):
+    with TestClient(_app(projects, viewer=False)) as c:
+        assert c.get("/api/viewer").json() == {"running": False}
+        assert c.get("/api/health").json()["viewer_port"] is None
+        assert "viewer" in _error(c.post("/api/projects/demo/pairs/1/view"), 409)
+        assert c.get("/api/projects/demo/pairs").json()["total"] == 3
+
+
+def test_pages_and_static_files(client):
+    for url in ("/", "/projects/demo", "/projects/demo/pairs/1"):
+        res = client.get(url)
+        assert res.status_code == 200 and res.headers["content-type"].startswith("text/html")
+    assert "review.js" in client.get("/projects/demo/pairs/1").text
+    assert client.get("/static/app.js").status_code == 200
+    _error(client.get("/static/../app/main.py"), 404)
+
+
+def test_explicit_project_paths_and_settings_from_the_environment(tmp_path, projects, monkeypatch):
+    elsewhere = tmp_path / "elsewhere"
+    shutil.copytree(projects / "demo", elsewhere / "drive7")
+    with TestClient(_app(tmp_path / "empty", project_paths=(elsewhere / "drive7",))) as c:
+        assert [p["name"] for p in c.get("/api/projects").json()["projects"]] == ["drive7"]
+        assert c.get("/api/projects/drive7/pairs").json()["total"] == 3
+        _error(c.get("/api/projects/demo"), 404)
+    from app.routes.deps import ProjectRegistry
+
+    shutil.copytree(projects / "demo", tmp_path / "other" / "drive7")
+    with pytest.raises(ValueError, match="both named"):
+        ProjectRegistry(tmp_path, (elsewhere / "drive7", tmp_path / "other" / "drive7"))
+    with pytest.raises(LookupError, match="no sfl project"):
+        ProjectRegistry(tmp_path, (tmp_path / "not-a-project",))
+    monkeypatch.setenv("SFL_PORT", "9123")
+    monkeypatch.setenv("SFL_PROJECT_PATHS", f'["{elsewhere / "drive7"}"]')
+    s = Settings()
+    assert s.port == 9123 and s.project_paths == (elsewhere / "drive7",) and s.host == "127.0.0.1"
+
+
+def test_reoptimise_streams_to_the_viewer_and_the_gui_button_starts_it(client):
+    client.post("/api/projects/demo/pairs/1/view")
+    job = _wait_job(client, client.post("/api/projects/demo/pairs/1/fits", json={"iterations": 20}).json()["id"])
+    assert job["state"] == "done" and job["live"]["updates"] >= 1
+    viewer = client.get("/api/viewer").json()
+    assert viewer["pair"]["fit_id"] == job["live"]["fit_id"]  # the view shows the new fit afterwards
+    assert {"/pair/boxes", "/pair/warped", "/pair/preview"} <= set(viewer["nodes"])
+    web = client.app.state.web
+    web.viewer._reoptimise_clicked()  # the "Re-optimise" button of the 3D view's panel
+    started = client.get("/api/projects/demo/jobs").json()["jobs"][0]
+    assert started["id"] != job["id"] and started["task"] == "optimise" and started["params"]["pairs"] == [1]
+    assert _wait_job(client, started["id"])["state"] == "done"
+
+
+def test_stopping_the_server_cancels_its_jobs(projects):
+    with TestClient(_app(projects)) as c:
+        job_id = c.post("/api/projects/demo/pairs/2/fits", json={"iterations": 5000}).json()["id"]
+        t0 = time.perf_counter()
+    assert time.perf_counter() - t0 < 12
+    with Store.open(projects / "demo") as store:
+        assert store.get_job(job_id)["state"] == "cancelled"
+        assert store.get_pair(2)["status"] == "labelled"
+
+
+def test_serve_helpers_and_a_served_project(tmp_path, projects):
+    import json
+    import os
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import urllib.request
+
+    from app.serve import check_port_free, project_url, serve
+    from app.store import InvalidArgument, ProjectNotFound
+
+    assert project_url("0.0.0.0", 8000, "demo") == "http://127.0.0.1:8000/projects/demo"
+    assert project_url("127.0.0.1", 9000) == "http://127.0.0.1:9000/"
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        with pytest.raises(InvalidArgument, match="cannot listen"):
+            check_port_free("127.0.0.1", busy.getsockname()[1])
+    with pytest.raises(ProjectNotFound):
+        serve([tmp_path / "nothing"], port=0)
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    code = f"from app.serve import serve; serve([{str(projects / 'demo')!r}], port={port}, viser_port=0)"
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=Path(__file__).resolve().parents[1])
+    try:
+        lines = []
+        deadline = time.monotonic() + 60
+        while not any("press Ctrl-C" in line for line in lines):
+            assert time.monotonic() < deadline and proc.poll() is None, "".join(lines)
+            lines.append(proc.stdout.readline())
+        assert f"sfl web tool: http://127.0.0.1:{port}/projects/demo\n" in lines
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/projects/demo") as res:
+            assert json.load(res)["pairs"] == 3
+    finally:
+        os.kill(proc.pid, signal.SIGINT)
+        out, _ = proc.communicate(timeout=20)
+    assert proc.returncode == 0 and "sfl web tool stopped" in out and "Traceback" not in out

@@ -1,0 +1,82 @@
+"""Tiny web-tool projects built in code, shared by the API, viewer and browser tests.
+
+Pairs come from the synthetic LiDAR generator (``tiny`` scenes, exact ground truth); a "labelled"
+pair gets an oracle fit made from the scene's own boxes and motions (plus optional flow noise, so
+quality and EPE differ between pairs) instead of running the optimiser, so building a project
+takes a fraction of a second per pair.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from app.importer import import_source
+from app.store import Store
+
+
+def oracle_fit(sim, noise_m: float = 0.0, seed: int = 0):
+    """A :class:`~sfl_core.labeller.fit.MotionFit` of a synthetic pair from its true boxes and
+    motions: moving objects kept (P_M 0.95), static ones not (P_M 0.1); ``flow`` = the true flow
+    plus Gaussian noise of ``noise_m`` metres per axis."""
+    from sfl_core.labeller.fit import MotionFit
+
+    pair = sim.pair
+    K = len(sim.boxes1)
+    inst = pair.instances
+    moving = sim.moving.astype(bool)
+    point_box = np.where((inst >= 0) & moving[np.clip(inst, 0, K - 1)], inst, -1).astype(np.int64)
+    flow = pair.flow.astype(np.float32).copy()
+    if noise_m:
+        flow += np.random.default_rng(seed).normal(0.0, noise_m, flow.shape).astype(np.float32)
+    return MotionFit(
+        ego_T=pair.ego_T.copy(), boxes=sim.boxes1.astype(np.float64), box_T=sim.box_T.astype(np.float64),
+        motion_prob=np.where(moving, 0.95, 0.1), kept=moving.copy(),
+        box_points=np.bincount(point_box[point_box >= 0], minlength=K)[:K].astype(np.int64),
+        point_box=point_box, flow=flow, loss_history=np.linspace(1.0, 0.2, 20).astype(np.float32),
+        config={"preset": "oracle"}, info={"pair": pair.name},
+    )
+
+
+def record_fit(store: Store, pair_id: int, sim, noise_m: float = 0.0) -> dict:
+    """Record an oracle fit of pair ``pair_id`` as its current fit (files, quality, EPE); the fit row."""
+    from app.batch import PairResult
+    from app.jobs import write_fit_files
+    from sfl_core.metrics import evaluation_mask, scene_flow_metrics
+    from sfl_core.quality import label_quality
+
+    pair = sim.pair
+    fit = oracle_fit(sim, noise_m, seed=pair_id)
+    row = store.begin_fit(pair_id, job_id=None, preset="fast")
+    digest = write_fit_files(fit, pair.ground1, store.project_file(row["path"]), store.project_file(row["ground_path"]))
+    q = label_quality(pair.pc1, fit, pair.pc2, ground=pair.ground1)
+    m = scene_flow_metrics(fit.flow, pair.flow, mask=evaluation_mask(pair.pc1, ground=pair.ground1))
+    store.finish_fit(row["id"], PairResult(
+        pair_id=pair_id, fit_id=row["id"], ok=True, config=fit.config, checksum=digest, final_loss=0.2,
+        quality=q.quality, outlier_share=q.outlier_share, n_boxes=len(fit.boxes), n_kept=fit.n_kept,
+        n_dynamic=int(fit.dynamic.sum()), epe3d=m["epe3d"], metrics=m, seconds=0.0, worker="test",
+    ).to_dict())
+    return store.get_fit(row["id"])
+
+
+def make_project(projects_dir: Path, name: str = "demo", *, n_pairs: int = 3, labelled: int = 2,
+                 noise: tuple[float, ...] = (0.02, 0.08, 0.0, 0.0)) -> Path:
+    """A project ``projects_dir/name`` of ``n_pairs`` tiny synthetic pairs (seeds 1, 2, ...), the
+    first ``labelled`` with oracle fits (pair k with flow noise ``noise[k]``); its folder."""
+    from sfl_core.io import save_pair
+    from sfl_core.synthetic import simulate_pair
+
+    data = Path(projects_dir).parent / f"{name}-data"
+    data.mkdir(parents=True, exist_ok=True)
+    sims = []
+    for k in range(n_pairs):
+        sim = simulate_pair("tiny", seed=k + 1)
+        save_pair(data / f"pair_{k:03d}.npz", sim.pair)
+        sims.append(sim)
+    root = Path(projects_dir) / name
+    with Store.create(root) as store:
+        report = import_source(store, data, "pairs", preset="fast")
+        for k, pid in enumerate(report.pair_ids[:labelled]):
+            record_fit(store, pid, sims[k], noise[k % len(noise)])
+    return root
