@@ -119,8 +119,13 @@ def demo(
     label_preset: str = typer.Option("argoverse2", "--label-preset", help="Labeller preset (kitti, argoverse2, nuscenes, fast)."),
     workers: int = typer.Option(min(_default_workers(), 5), "-j", "--workers", min=1, help="Labelling processes."),
     force: bool = typer.Option(False, "--force", help="Rewrite the demo pairs (and so label them again)."),
+    no_serve: bool = typer.Option(False, "--no-serve", help="Only create and label the project; do not start the web tool."),
+    host: str = typer.Option("127.0.0.1", "--host", help="Address the web tool binds to."),
+    port: int = typer.Option(8000, "--port", min=1, max=65535, help="Port of the web pages and the JSON API."),
+    viser_port: int = typer.Option(8080, "--viser-port", min=0, max=65535, help="Port of the 3D viewer (0 = any free port)."),
 ) -> None:
-    """Create the demo project: synthetic pairs with exact ground truth, imported and auto-labelled."""
+    """Create the demo project (synthetic pairs with exact ground truth, imported and auto-labelled)
+    and serve it in the web tool, printing the URL of its project page."""
     from app.demo import run_demo
 
     try:
@@ -129,6 +134,32 @@ def demo(
     except _user_errors() as exc:
         _fail(str(exc), _error_code(exc))
     typer.echo(summary)
+    if no_serve:
+        return
+    _serve([project], host=host, port=port, viser_port=viser_port, open_browser=False)
+
+
+def _serve(paths, *, host: str, port: int, viser_port: int, open_browser: bool) -> None:
+    from app.projects import resolve_project_arg
+    from app.serve import serve as run_server
+
+    try:
+        roots = [resolve_project_arg(str(p)) for p in paths]
+        run_server(roots, host=host, port=port, viser_port=viser_port, open_browser=open_browser)
+    except _user_errors() as exc:
+        _fail(str(exc), _error_code(exc))
+
+
+@app.command()
+def serve(
+    projects: List[str] = typer.Argument(None, help="Project folders or names to serve (all under projects/ when none)."),
+    host: str = typer.Option("127.0.0.1", "--host", help="Address to bind (127.0.0.1 keeps it on this machine)."),
+    port: int = typer.Option(8000, "--port", min=1, max=65535, help="Port of the web pages and the JSON API."),
+    viser_port: int = typer.Option(8080, "--viser-port", min=0, max=65535, help="Port of the 3D viewer (0 = any free port)."),
+    open_browser: bool = typer.Option(False, "--open", help="Open the project page in a browser."),
+) -> None:
+    """Serve projects in the web labelling and inspection tool (pages, JSON API under /api, 3D viewer)."""
+    _serve(projects or [], host=host, port=port, viser_port=viser_port, open_browser=open_browser)
 
 
 @app.command()

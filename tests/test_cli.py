@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import os
+import signal
 import shutil
 import subprocess
 import sys
@@ -43,7 +45,7 @@ def test_demo_creates_a_labelled_project_and_is_idempotent(tmp_path):
 
     project = tmp_path / "demo"
     args = ["demo", "--project", str(project), "--pairs", "2", "--preset", "tiny", "--seed", "1",
-            "--label-preset", "fast", "-j", "1"]
+            "--label-preset", "fast", "-j", "1", "--no-serve"]
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
     assert f"demo project in {project.resolve()}" in res.output and "2 labelled" in res.output
@@ -103,15 +105,49 @@ def test_every_command_is_documented_in_the_readme():
         assert cmd.callback.__doc__, f"command {cmd.name or cmd.callback.__name__} has no docstring"
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
 @pytest.mark.skipif(shutil.which("make") is None, reason="make is not installed")
 def test_make_run_smoke(tmp_path):
+    """`make run` creates and labels the demo project, then serves it: the printed page answers."""
+    import time
+    import urllib.request
+
     if not (ROOT / ".venv" / "bin" / "sfl").exists():
         pytest.skip("the project venv is not installed (make run would install it)")
     out = tmp_path / "demo"
-    env = dict(os.environ, DEMO_ARGS=f"--project {out} --pairs 1 --preset tiny --seed 1 --label-preset fast -j 1")
-    res = subprocess.run(["make", "-s", "run"], cwd=ROOT, capture_output=True, text=True, env=env, timeout=600)
-    assert res.returncode == 0, res.stdout + res.stderr
-    assert (out / "data" / "pair_000.npz").is_file() and "demo project in" in res.stdout
+    port, viser_port = _free_port(), _free_port()
+    env = dict(os.environ, DEMO_ARGS=f"--project {out} --pairs 1 --preset tiny --seed 1 --label-preset fast -j 1 "
+                                     f"--port {port} --viser-port {viser_port}")
+    proc = subprocess.Popen(["make", "-s", "run"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, env=env, start_new_session=True)
+    lines = []
+    try:
+        deadline = time.monotonic() + 300
+        url = None
+        while time.monotonic() < deadline and url is None:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if "sfl web tool:" in line:
+                url = line.split("sfl web tool:", 1)[1].strip()
+        assert url is not None, "".join(lines)
+        assert (out / "data" / "pair_000.npz").is_file() and any("demo project in" in ln for ln in lines)
+        with urllib.request.urlopen(url, timeout=30) as resp:
+            assert resp.status == 200 and b"<html" in resp.read().lower()
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/projects/demo", timeout=30) as resp:
+            body = json.loads(resp.read())
+            assert body["project"] == "demo" and body["pairs"] == 1
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=30)
 
 
 def _write_bins(tmp_path, pair):
