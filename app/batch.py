@@ -198,16 +198,20 @@ def inputs_from_store(inputs: dict) -> tuple[FrameInput, FrameInput]:
     return tuple(FrameInput(f["path"], f["key"], f["format"], f["checksum"]) for f in inputs["frames"])
 
 
-def _write_fit(fit, ground1, fit_path: str, ground_path: str) -> str:
-    """Write the fit (npz + json) and the ground mask atomically; return the fit file's checksum."""
+def write_fit_files(fit, ground1, fit_path, ground_path) -> str:
+    """Write a fit (``.npz`` + ``.json``) and its ground mask ``ground1 (N,) bool`` atomically
+    (temporary names, then renames); return the fit file's checksum. Safe across processes and
+    threads (the temporary names carry both ids). Used by batch labelling and the web jobs."""
+    import threading
+
     import numpy as np
 
     from app.importer import file_checksum
     from sfl_core.labeller.fit import save_fit
 
-    out = Path(fit_path)
+    out, ground_path = Path(fit_path), Path(ground_path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tag = f"tmp-{os.getpid()}"
+    tag = f"tmp-{os.getpid()}-{threading.get_ident()}"
     tmp = out.with_name(f"{out.stem}.{tag}.npz")
     tmp_ground = out.with_name(f"{out.stem}.{tag}.ground.npz")
     try:
@@ -221,6 +225,7 @@ def _write_fit(fit, ground1, fit_path: str, ground_path: str) -> str:
             if p.exists():
                 p.unlink()
     return file_checksum(out)
+
 
 
 def _fit_metrics(pair, fit) -> dict | None:
@@ -255,7 +260,7 @@ def run_pair_task(task: PairTask) -> PairResult:
         report = label_quality(pair.pc1, fit, pair.pc2, ground=prepared.ground1)
         metrics = _fit_metrics(pair, fit)
         stage = "write"
-        digest = _write_fit(fit, prepared.ground1, task.fit_path, task.ground_path)
+        digest = write_fit_files(fit, prepared.ground1, task.fit_path, task.ground_path)
     except Exception as exc:  # every failure becomes a recorded result; the batch goes on
         kind, message = _classify(exc, stage, task)
         return PairResult(

@@ -48,32 +48,6 @@ class JobCancelled(KeyboardInterrupt):
     calls record the job as cancelled and clean up as they do for Ctrl-C)."""
 
 
-def write_fit_files(fit, ground1, fit_path: Path, ground_path: Path) -> str:
-    """Write a fit (``.npz`` + ``.json``) and its ground mask ``ground1 (N,) bool`` atomically (temporary
-    names, then renames); returns the fit file's checksum."""
-    import numpy as np
-
-    from app.importer import file_checksum
-    from sfl_core.labeller.fit import save_fit
-
-    fit_path, ground_path = Path(fit_path), Path(ground_path)
-    fit_path.parent.mkdir(parents=True, exist_ok=True)
-    tag = f"web-{os.getpid()}-{threading.get_ident()}"
-    tmp = fit_path.with_name(f"{fit_path.stem}.{tag}.npz")
-    tmp_ground = fit_path.with_name(f"{fit_path.stem}.{tag}.ground.npz")
-    try:
-        save_fit(tmp, fit)
-        np.savez_compressed(tmp_ground, ground1=np.asarray(ground1, dtype=bool))
-        os.replace(tmp_ground, ground_path)
-        os.replace(tmp.with_suffix(".json"), fit_path.with_suffix(".json"))
-        os.replace(tmp, fit_path)
-    finally:
-        for p in (tmp, tmp.with_suffix(".json"), tmp_ground):
-            if p.exists():
-                p.unlink()
-    return file_checksum(fit_path)
-
-
 def _fit_result(store: Store, inputs: dict, fit_row: dict, preset: str, iterations: int | None,
                 on_step, step_every: int) -> dict:
     """Fit one pair and write its files; a :class:`app.batch.PairResult` dict (failures included,
@@ -82,7 +56,7 @@ def _fit_result(store: Store, inputs: dict, fit_row: dict, preset: str, iteratio
     import socket
     import traceback
 
-    from app.batch import PairResult, inputs_from_store, load_inputs
+    from app.batch import PairResult, inputs_from_store, load_inputs, write_fit_files
     from app.store import software_version
 
     def finite(x):

@@ -150,7 +150,7 @@ def test_disk_full_and_permission_errors_stop_the_run_and_put_pairs_back(tmp_pat
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(batch, "_write_fit", full)
+    monkeypatch.setattr(batch, "write_fit_files", full)
     store = _project(tmp_path, pair_dir, n=3)
     with pytest.raises(DiskFullError, match="disk full while writing the fit"):
         label_project(store, engine="inline")
@@ -161,7 +161,7 @@ def test_disk_full_and_permission_errors_stop_the_run_and_put_pairs_back(tmp_pat
     def denied(*args, **kwargs):
         raise PermissionError(errno.EACCES, "Permission denied")
 
-    monkeypatch.setattr(batch, "_write_fit", denied)
+    monkeypatch.setattr(batch, "write_fit_files", denied)
     res = runner.invoke(app, ["label", str(store.root), "--engine", "inline", "--pairs", "1"])
     assert res.exit_code == 1 and "permission denied writing" in res.output and "Traceback" not in res.output
     assert store.status_counts()["new"] == 3

@@ -42,7 +42,7 @@ def oracle_fit(sim, noise_m: float = 0.0, seed: int = 0):
 def record_fit(store: Store, pair_id: int, sim, noise_m: float = 0.0) -> dict:
     """Record an oracle fit of pair ``pair_id`` as its current fit (files, quality, EPE); the fit row."""
     from app.batch import PairResult
-    from app.jobs import write_fit_files
+    from app.batch import write_fit_files
     from sfl_core.metrics import evaluation_mask, scene_flow_metrics
     from sfl_core.quality import label_quality
 
