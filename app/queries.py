@@ -1,28 +1,17 @@
 """Store queries the web tool needs beyond :class:`app.store.Store`'s (all through ``store.db``).
 
 - :func:`pair_page`: one page of pairs with the filters of the project page (status, ground truth,
-  quality and EPE ranges, name substring) and its total, in two indexed queries.
+  quality and EPE ranges, name substring) and its total.
 - :func:`set_job_done`: progress count of a job whose runner does not count itself (exports).
 - :func:`newest_job_id` / :func:`job_started_after`: find the job row a library call created.
 """
 
 from __future__ import annotations
 
-import math
 import os
 from typing import Iterable
 
-from app.store import SORT_KEYS, Store, utc_now
-from app.store.errors import InvalidArgument
-from app.store.schema import PAIR_STATUSES
-
-
-def _number(name: str, value: float | None) -> float | None:
-    if value is None:
-        return None
-    if not math.isfinite(float(value)):
-        raise InvalidArgument(f"{name} must be a finite number of metres, got {value!r}")
-    return float(value)
+from app.store import Store, utc_now
 
 
 def pair_page(
@@ -40,44 +29,14 @@ def pair_page(
     epe_max: float | None = None,
     name: str | None = None,
 ) -> tuple[list[dict], int]:
-    """``(rows, total)``: one page of pairs (rows as :meth:`Store.list_pairs`) and how many match.
-
-    sort: a key of :data:`app.store.SORT_KEYS`; rows without a value for it come last either way,
-    ties by id. name: case-insensitive substring of the pair name. EPE bounds keep only pairs
-    that have an EPE (ground truth and a fit).
-    """
-    if sort not in SORT_KEYS:
-        raise InvalidArgument(f"unknown sort key {sort!r}; choose from {', '.join(SORT_KEYS)}")
-    where, params = [], []
-    wanted = list(status or [])
-    bad = [s for s in wanted if s not in PAIR_STATUSES]
-    if bad:
-        raise InvalidArgument(f"unknown pair status {bad[0]!r}; choose from {', '.join(PAIR_STATUSES)}")
-    if wanted:
-        where.append(f"p.status IN ({', '.join('?' * len(wanted))})")
-        params += wanted
-    if has_gt is not None:
-        where.append(("" if has_gt else "NOT ") + "p.flow_kind IN ('gt', 'ego-only')")
-    for col, op, label, value in (("quality", ">=", "quality_min", quality_min), ("quality", "<=", "quality_max", quality_max),
-                                  ("epe3d", ">=", "epe_min", epe_min), ("epe3d", "<=", "epe_max", epe_max)):
-        v = _number(label, value)
-        if v is not None:
-            where.append(f"p.{col} {op} ?")
-            params.append(v)
-    if name:
-        where.append("p.name LIKE ? ESCAPE '\\'")
-        params.append("%" + name.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_") + "%")
-    clause = (" WHERE " + " AND ".join(where)) if where else ""
-    col = SORT_KEYS[sort]
-    direction = "DESC" if descending else "ASC"
-    order = f"p.id {direction}" if sort == "id" else f"{col} {direction} NULLS LAST, p.id ASC"
-    with store.read() as db:
-        total = db.execute(f"SELECT count(*) FROM pairs p{clause}", params).fetchone()[0]
-        ids = [r[0] for r in db.execute(f"SELECT p.id FROM pairs p{clause} ORDER BY {order} LIMIT ? OFFSET ?",
-                                        params + [int(limit), int(offset)])]
-        rows = store.list_pairs(ids=ids) if ids else []
-    by_id = {r["id"]: r for r in rows}
-    return [by_id[i] for i in ids], int(total)
+    """``(rows, total)``: one page of pairs (rows as :meth:`Store.list_pairs`, same filters) and
+    how many match, read in one transaction."""
+    filters = dict(status=list(status) if status else None, has_gt=has_gt, quality_min=quality_min,
+                   quality_max=quality_max, epe_min=epe_min, epe_max=epe_max, name=name)
+    with store.read():
+        rows = store.list_pairs(sort=sort, descending=descending, limit=limit, offset=offset, **filters)
+        total = store.count_pairs(**filters)
+    return rows, int(total)
 
 
 def set_job_done(store: Store, job_id: int, done: int, *, message: str | None = None) -> None:

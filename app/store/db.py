@@ -353,7 +353,7 @@ class Store:
         return row
 
     def _pair_filter(
-        self, status, has_gt, quality_min, quality_max, ids
+        self, status, has_gt, quality_min, quality_max, ids, epe_min=None, epe_max=None, name=None
     ) -> tuple[str, list]:
         where, params = [], []
         if status is not None:
@@ -366,12 +366,17 @@ class Store:
                 params += wanted
         if has_gt is not None:
             where.append("p.flow_kind IN ('gt', 'ego-only')" if has_gt else "p.flow_kind NOT IN ('gt', 'ego-only')")
-        for value, op, name in ((quality_min, ">=", "quality_min"), (quality_max, "<=", "quality_max")):
+        for col, value, op, label in (("quality", quality_min, ">=", "quality_min"),
+                                      ("quality", quality_max, "<=", "quality_max"),
+                                      ("epe3d", epe_min, ">=", "epe_min"), ("epe3d", epe_max, "<=", "epe_max")):
             if value is not None:
                 if finite_or_none(value) is None:
-                    raise InvalidArgument(f"{name} must be a finite number of metres, got {value!r}")
-                where.append(f"p.quality {op} ?")
+                    raise InvalidArgument(f"{label} must be a finite number of metres, got {value!r}")
+                where.append(f"p.{col} {op} ?")
                 params.append(float(value))
+        if name:
+            where.append("p.name LIKE ? ESCAPE '\\'")
+            params.append("%" + name.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_") + "%")
         if ids is not None:
             ids = [int(i) for i in ids]
             where.append(f"p.id IN ({', '.join('?' * len(ids))})" if ids else "0")
@@ -390,10 +395,14 @@ class Store:
         quality_min: float | None = None,
         quality_max: float | None = None,
         ids: Iterable[int] | None = None,
+        epe_min: float | None = None,
+        epe_max: float | None = None,
+        name: str | None = None,
     ) -> list[dict]:
         """One page of pairs, filtered and sorted; each row a dict (the ``sfl pairs --json`` rows).
 
-        status: one status or several; sort: a key of :data:`SORT_KEYS` (``quality`` is a mean
+        status: one status or several; epe_min/epe_max keep pairs with an EPE in range; name: a
+        case-insensitive substring of the pair name; sort: a key of :data:`SORT_KEYS` (``quality`` is a mean
         distance in metres, lower is better, so ``descending=True`` lists the worst first); rows
         without a value for the sort key come last either way, ties are broken by id. limit None =
         every row from ``offset``.
@@ -407,7 +416,7 @@ class Store:
             raise InvalidArgument(f"limit must be >= 0, got {limit}")
         if int(offset) < 0:
             raise InvalidArgument(f"offset must be >= 0, got {offset}")
-        where, params = self._pair_filter(status, has_gt, quality_min, quality_max, ids)
+        where, params = self._pair_filter(status, has_gt, quality_min, quality_max, ids, epe_min, epe_max, name)
         col = SORT_KEYS[sort]
         direction = "DESC" if descending else "ASC"
         order = f"p.id {direction}" if sort == "id" else f"{col} {direction} NULLS LAST, p.id ASC"
@@ -422,9 +431,12 @@ class Store:
         has_gt: bool | None = None,
         quality_min: float | None = None,
         quality_max: float | None = None,
+        epe_min: float | None = None,
+        epe_max: float | None = None,
+        name: str | None = None,
     ) -> int:
         """Number of pairs matching the same filters as :meth:`list_pairs` (for paging)."""
-        where, params = self._pair_filter(status, has_gt, quality_min, quality_max, None)
+        where, params = self._pair_filter(status, has_gt, quality_min, quality_max, None, epe_min, epe_max, name)
         return self._one(f"SELECT count(*) AS n FROM pairs p{where}", params)["n"]
 
     def get_pair(self, pair_id: int) -> dict:
