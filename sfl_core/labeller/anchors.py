@@ -132,7 +132,8 @@ def _search_translation(
     """Best x-y translation of ``pts (P,3)`` (already ego-warped) onto the target; coarse to fine."""
     best_t, best = np.zeros(2), np.inf
     centre = np.zeros(2)
-    for step, half in ((0.5, half_width), (0.1, 0.4), (0.025, 0.1)):
+    # Two levels; the ICP refinement that follows does the last centimetres.
+    for step, half in ((0.5, half_width), (0.1, 0.4)):
         offs = np.arange(-half, half + 1e-9, step)
         grid = np.stack(np.meshgrid(offs, offs, indexing="ij"), -1).reshape(-1, 2) + centre  # (G, 2)
         moved = pts[None, :, :].repeat(len(grid), 0)

@@ -276,7 +276,7 @@ def optimize_motion(
     ]
     if config.motion_solver == "adam":
         groups += [{"params": [tk], "lr": config.lr}, {"params": [theta], "lr": config.lr * 0.2}]
-    opt = torch.optim.Adam(groups)
+    opt = torch.optim.Adam(groups, foreach=True)
     base_lr = [g["lr"] for g in groups]
 
     def ego():
