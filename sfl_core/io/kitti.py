@@ -10,12 +10,10 @@ import os
 
 import numpy as np
 
-from ..errors import ScanFormatError
 from ..types import Scan
-from .scan import check_scan_file, scan_from_arrays
+from .scan import read_float32_records, scan_from_arrays
 
 KITTI_COLUMNS = 4
-_ROW_BYTES = KITTI_COLUMNS * 4
 
 
 def read_kitti_bin(path: str | os.PathLike) -> Scan:
@@ -24,15 +22,5 @@ def read_kitti_bin(path: str | os.PathLike) -> Scan:
     Raises ``FileNotFoundError`` when missing and :class:`ScanFormatError` when the size is not a
     multiple of 16 bytes (4 float32 per point) or the file is empty.
     """
-    p = check_scan_file(path)
-    size = p.stat().st_size
-    if size % _ROW_BYTES:
-        raise ScanFormatError(
-            p,
-            f"size {size} bytes is not a multiple of {_ROW_BYTES} (4 float32 per point), "
-            "so it is not a KITTI velodyne .bin",
-        )
-    if size == 0:
-        raise ScanFormatError(p, "contains no points")
-    rows = np.fromfile(p, dtype="<f4").reshape(-1, KITTI_COLUMNS)
+    p, rows = read_float32_records(path, KITTI_COLUMNS, "a KITTI velodyne .bin")
     return scan_from_arrays(p, rows[:, :3], intensity=rows[:, 3])

@@ -12,12 +12,10 @@ import re
 
 import numpy as np
 
-from ..errors import ScanFormatError
 from ..types import Scan
-from .scan import check_scan_file, scan_from_arrays
+from .scan import read_float32_records, scan_from_arrays
 
 NUSCENES_COLUMNS = 5
-_ROW_BYTES = NUSCENES_COLUMNS * 4
 _TIME_IN_NAME = re.compile(r"__(\d{16})\.pcd\.bin$", re.IGNORECASE)
 
 
@@ -35,17 +33,7 @@ def read_nuscenes_bin(path: str | os.PathLike) -> Scan:
     and :class:`ScanFormatError` when the size is not a multiple of 20 bytes, the file is empty or
     the ring column holds non-integers (a sign the file is not nuScenes).
     """
-    p = check_scan_file(path)
-    size = p.stat().st_size
-    if size % _ROW_BYTES:
-        raise ScanFormatError(
-            p,
-            f"size {size} bytes is not a multiple of {_ROW_BYTES} (5 float32 per point), "
-            "so it is not a nuScenes .pcd.bin",
-        )
-    if size == 0:
-        raise ScanFormatError(p, "contains no points")
-    rows = np.fromfile(p, dtype="<f4").reshape(-1, NUSCENES_COLUMNS)
+    p, rows = read_float32_records(path, NUSCENES_COLUMNS, "a nuScenes .pcd.bin")
     return scan_from_arrays(
         p, rows[:, :3], intensity=rows[:, 3], ring=rows[:, 4], timestamp=nuscenes_timestamp(p.name)
     )

@@ -84,6 +84,25 @@ def is_scan_file(path: str | os.PathLike) -> bool:
     return True
 
 
+def read_float32_records(path: str | os.PathLike, columns: int, what: str) -> tuple[Path, np.ndarray]:
+    """Read a headerless little-endian float32 record file into ``(path, rows (N, columns))``.
+
+    The layout of KITTI ``.bin`` (4 columns) and nuScenes ``.pcd.bin`` (5 columns) files. Raises
+    ``FileNotFoundError`` when missing and :class:`ScanFormatError` when the size is not a
+    multiple of the record size (naming ``what`` the file then is not) or the file is empty.
+    """
+    p = check_scan_file(path)
+    size = p.stat().st_size
+    row_bytes = columns * 4
+    if size % row_bytes:
+        raise ScanFormatError(
+            p, f"size {size} bytes is not a multiple of {row_bytes} ({columns} float32 per point), so it is not {what}"
+        )
+    if size == 0:
+        raise ScanFormatError(p, "contains no points")
+    return p, np.fromfile(p, dtype="<f4").reshape(-1, columns)
+
+
 def check_scan_file(path: str | os.PathLike) -> Path:
     """Return ``path`` as a :class:`Path` after checking it is an existing regular file.
 
