@@ -10,7 +10,6 @@ from __future__ import annotations
 import os
 import re
 
-import numpy as np
 
 from ..types import Scan
 from .scan import read_float32_records, scan_from_arrays
