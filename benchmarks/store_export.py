@@ -16,8 +16,7 @@ from pathlib import Path
 
 from app.batch import label_project
 from app.export import ExportOptions, export_from_manifest, export_project
-from app.importer import import_source
-from app.store import Store
+from store_label_throughput import synthetic_project
 
 
 def main() -> None:
@@ -29,16 +28,9 @@ def main() -> None:
     ap.add_argument("--preset", default="argoverse2")
     args = ap.parse_args()
 
-    from sfl_core.io import save_pair
-    from sfl_core.synthetic import simulate_pair
-
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        (tmp / "src").mkdir()
-        for k in range(args.pairs):
-            save_pair(tmp / "src" / f"pair_{k:03d}.npz", simulate_pair(args.scene, seed=k).pair)
-        with Store.create(tmp / "proj") as store:
-            import_source(store, tmp / "src", "pairs", preset=args.preset)
+        with synthetic_project(tmp / "proj", tmp / "src", args.pairs, args.scene, args.preset) as store:
             t = time.perf_counter()
             label = label_project(store, engine="inline")
             print(f"labelled {label.done} '{args.scene}' pairs ({args.preset}) in {time.perf_counter() - t:.1f} s")

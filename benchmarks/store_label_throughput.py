@@ -22,6 +22,19 @@ from app.importer import import_source
 from app.store import Store
 
 
+def synthetic_project(root: Path, src: Path, n_pairs: int, scene: str, preset: str) -> Store:
+    """A new project at ``root`` with ``n_pairs`` synthetic pairs (written to ``src``) imported; open."""
+    from sfl_core.io import save_pair
+    from sfl_core.synthetic import simulate_pair
+
+    src.mkdir(parents=True)
+    for k in range(n_pairs):
+        save_pair(src / f"pair_{k:03d}.npz", simulate_pair(scene, seed=k).pair)
+    store = Store.create(root)
+    import_source(store, src, "pairs", preset=preset)
+    return store
+
+
 def run(template: Path, dest: Path, preset: str, **kwargs) -> tuple[float, dict]:
     shutil.copytree(template, dest)
     with Store.open(dest) as store:
@@ -62,16 +75,9 @@ def main() -> None:
     ap.add_argument("--preset", default="argoverse2")
     args = ap.parse_args()
 
-    from sfl_core.io import save_pair
-    from sfl_core.synthetic import simulate_pair
-
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        (tmp / "src").mkdir()
-        for k in range(args.pairs):
-            save_pair(tmp / "src" / f"pair_{k:03d}.npz", simulate_pair(args.scene, seed=k).pair)
-        with Store.create(tmp / "template") as store:
-            import_source(store, tmp / "src", "pairs", preset=args.preset)
+        synthetic_project(tmp / "template", tmp / "src", args.pairs, args.scene, args.preset).close()
 
         results = {}
         for j in (1, 2):
