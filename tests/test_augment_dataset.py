@@ -14,26 +14,12 @@ from sfl_core.errors import ScanFormatError
 from sfl_core.io import save_pair
 from sfl_core.labeller.fit import MotionFit, save_fit
 from sfl_core.synthetic import simulate_pair
+from test_augment import fit_from_truth
 
 
 def truth_fit(sp, nan_rows=()) -> tuple[np.ndarray, MotionFit]:
     """Source rows (``nan_rows`` made non-finite) and the exact fit of a synthetic pair's truth."""
-    pair = sp.pair
-    rows = list(nan_rows)
-    pc1 = pair.pc1.copy()
-    pc1[rows] = np.nan
-    inst = pair.instances
-    K = len(sp.boxes1)
-    point_box = np.where((inst >= 0) & sp.moving[np.maximum(inst, 0)], inst, -1).astype(np.int64)
-    point_box[rows] = -1
-    flow = pair.flow.copy()
-    flow[rows] = np.nan
-    fit = MotionFit(
-        ego_T=sp.ego_T.copy(), boxes=sp.boxes1.copy(), box_T=sp.box_T.copy(),
-        motion_prob=np.where(sp.moving, 1.0, 0.0), kept=sp.moving.copy(),
-        box_points=np.bincount(inst[inst >= 0], minlength=K), point_box=point_box, flow=flow,
-    )
-    return pc1, fit
+    return fit_from_truth(sp, nan_rows=nan_rows)
 
 
 @pytest.fixture(scope="module")
