@@ -94,6 +94,16 @@ SEQUENCES = (
 )
 
 
+def _timed(fn, repeats: int):
+    """``(last result, median seconds)`` of ``repeats`` calls of ``fn``."""
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return out, statistics.median(times)
+
+
 def pair_and_sequence_times(data: Path, repeats: int) -> None:
     """Median load time of every real pair (adapters) and of every sequence (index + first frame)."""
     from sfl_core.io import load_pair, load_sequence
@@ -103,12 +113,8 @@ def pair_and_sequence_times(data: Path, repeats: int) -> None:
         path = data / rel
         if not path.exists():
             continue
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            pair = load_pair(path)
-            times.append(time.perf_counter() - t0)
-        rows.append(("pair", rel, f"{len(pair.pc1)}/{len(pair.pc2)} rows, flow {pair.flow_kind}", statistics.median(times)))
+        pair, t = _timed(lambda: load_pair(path), repeats)
+        rows.append(("pair", rel, f"{len(pair.pc1)}/{len(pair.pc2)} rows, flow {pair.flow_kind}", t))
     kw = {
         "kitti-odometry-00": {"poses": data / "kitti-odometry-00/poses/KITTI_00_gt.txt",
                               "calib": data / "kitti-odometry-00/derived/calib_Tr_velo_to_cam0_seq00.txt"},
@@ -117,13 +123,13 @@ def pair_and_sequence_times(data: Path, repeats: int) -> None:
         path = data / rel
         if not path.exists():
             continue
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
+        def load_first(path=path, rel=rel):
             seq = load_sequence(path, **kw.get(rel, {}))
             seq.load(0)
-            times.append(time.perf_counter() - t0)
-        rows.append(("sequence", rel, f"{len(seq)} frames, {len(seq.pairs())} pairs", statistics.median(times)))
+            return seq
+
+        seq, t = _timed(load_first, repeats)
+        rows.append(("sequence", rel, f"{len(seq)} frames, {len(seq.pairs())} pairs", t))
     width = max(len(r[1]) for r in rows) if rows else 10
     print(f"{'kind':<9}{'path':<{width}}  {'median s':>8}  what")
     for kind, rel, what, t in rows:
