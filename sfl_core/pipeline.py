@@ -166,7 +166,7 @@ def estimate(
     box_T0 = box_transforms(res.ego_T, res.boxes, res.motion)
     cost = partial(plane_residual, index=index, tgt_normals=prep.normals2, mix=cfg.optimize.point_to_point,
                    tau=cfg.optimize.truncation, slack=cfg.optimize.tangential_slack)
-    observed = observed_motion(prep.pc1, prep.normals1, res.boxes, box_T0, res.ego_T, lambda q: cost(q),
+    observed = observed_motion(prep.pc1, prep.normals1, res.boxes, box_T0, res.ego_T, cost,
                                step=cfg.keep.observe_step, min_rise=cfg.keep.observe_rise,
                                min_mean_rise=cfg.keep.observe_mean_rise)
     structure = structure_share(prep.pc1, seg, res.boxes, max_extent=cfg.keep.structure_extent)
