@@ -107,24 +107,6 @@ def _cluster(points_xy: np.ndarray, eps: float, min_points: int) -> np.ndarray:
     return np.asarray(pcd.cluster_dbscan(eps=eps, min_points=min(min_points, 4)), dtype=np.int64)
 
 
-def _oriented_box(pts: np.ndarray, pad: float) -> np.ndarray:
-    """Box around ``pts (P,3)``: heading from the principal axis in x-y, extents padded by ``pad``."""
-    xy = pts[:, :2] - pts[:, :2].mean(axis=0)
-    cov = xy.T @ xy / max(len(xy) - 1, 1)
-    evals, evecs = np.linalg.eigh(cov)
-    major = evecs[:, np.argmax(evals)]
-    yaw = float(np.arctan2(major[1], major[0]))
-    c, s = np.cos(yaw), np.sin(yaw)
-    u = pts[:, 0] * c + pts[:, 1] * s
-    v = -pts[:, 0] * s + pts[:, 1] * c
-    lo = np.array([u.min(), v.min(), pts[:, 2].min()]) - pad
-    hi = np.array([u.max(), v.max(), pts[:, 2].max()]) + pad
-    mid = 0.5 * (lo + hi)
-    size = np.maximum(hi - lo, [1.0, 0.8, 1.0])
-    centre = np.array([mid[0] * c - mid[1] * s, mid[0] * s + mid[1] * c, mid[2]])
-    return np.array([*centre, *size, yaw])
-
-
 def _search_translation(
     pts: np.ndarray, index: NNIndex, tgt_normals: np.ndarray, half_width: float, tau: float, mix: float,
     slack: float,

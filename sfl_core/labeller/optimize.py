@@ -52,7 +52,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
@@ -465,8 +465,3 @@ def _to_T(Rt) -> np.ndarray:
     U, _, Vt = np.linalg.svd(out[:3, :3])
     out[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
     return out
-
-
-def config_dict(config: OptimizeConfig) -> dict:
-    """Plain-dict form of a config (for MotionFit.config and JSON)."""
-    return asdict(config)
