@@ -23,6 +23,7 @@ from .labeller.ego import estimate_ego
 from .labeller.fit import MotionFit
 from .labeller.flow import (
     assign_points, box_transforms, complete_boxes, observed_motion, rigid_flow, select_boxes, structure_share,
+    vertical_offsets,
 )
 from .labeller.optimize import optimize_motion
 from .ops.boxes import bev_iou
@@ -52,6 +53,18 @@ def _ground_height(pair: ScanPair, prepared: PreparedPair) -> float:
     if len(prepared.pc1):
         return float(np.percentile(prepared.pc1[:, 2], 2))
     return 0.0
+
+
+def off_plane_part(delta: np.ndarray) -> np.ndarray:
+    """The part of a near-identity rigid transform ``delta (4,4)`` that is not a planar motion:
+    its rotation with the yaw taken out (roll and pitch) and its z translation, ``(4,4)``."""
+    from .ops.so3 import yaw_rotation
+
+    out = np.eye(4)
+    yaw = float(np.arctan2(delta[1, 0], delta[0, 0]))
+    out[:3, :3] = yaw_rotation(-yaw) @ delta[:3, :3]
+    out[2, 3] = delta[2, 3]
+    return out
 
 
 def polish_ego(
@@ -127,14 +140,10 @@ def estimate(
     n_seeds = 0
     seg = segments(prep.pc1, eps=cfg.anchors.segment_eps)
     if cfg.seeds:
-        import open3d as o3d
-
         warped = prep.pc1 @ ego0[:3, :3].T + ego0[:3, 3]
-        target_cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(prep.pc2.astype(np.float64)))
-        target_cloud.normals = o3d.utility.Vector3dVector(prep.normals2.astype(np.float64))
         sb, sm, _ = residual_seeds(prep.pc1, warped, index, cfg.anchors, tgt_normals=prep.normals2,
                                    tau=cfg.optimize.truncation, mix=cfg.optimize.point_to_point,
-                                   slack=cfg.optimize.tangential_slack, target_cloud=target_cloud, ego_T=ego0,
+                                   slack=cfg.optimize.tangential_slack, ego_T=ego0,
                                    segment_labels=seg)
         n_seeds = len(sb)
         if n_seeds and n_grid:
@@ -174,8 +183,15 @@ def estimate(
                                        structure=structure)
     motion = res.motion.copy()
     motion[:, 1:3] = observed
-    grown = complete_boxes(prep.pc1, seg, res.boxes, kept,
-                           min_share=cfg.keep.complete_share, max_size=cfg.keep.max_size)
+    # A moving box's length lies along its motion (source frame: undo the ego rotation).
+    speed = np.linalg.norm(observed, axis=1)
+    ego_yaw = float(np.arctan2(res.ego_T[1, 0], res.ego_T[0, 0]))
+    headings = np.where(speed >= cfg.keep.min_observed_motion,
+                        np.arctan2(observed[:, 1], observed[:, 0]) - ego_yaw, np.nan)
+    grown = complete_boxes(nonground, res.boxes, kept, eps=cfg.keep.complete_eps, headings=headings,
+                           min_share=cfg.keep.complete_share, max_size=cfg.keep.max_size,
+                           reach=cfg.keep.complete_reach, box_T=box_transforms(res.ego_T, res.boxes, motion),
+                           ego_T=res.ego_T, cost=cost)
     if kept.any():
         _, retight, _ = select_boxes(nonground, grown, res.motion_prob, cfg.keep, observed=observed,
                                      structure=structure)
@@ -193,6 +209,13 @@ def estimate(
         if not cfg.polish.with_ground:
             static &= ~ground1
         ego_T, polish_report = polish_ego(res.ego_T, pair, static, cfg.polish, ground2=prep.ground2)
+        # The polish (ground included) fixes height, roll and pitch far better than the
+        # optimiser's non-ground points do; boxes ride on the same ground, so they take that part
+        # of the correction. Their planar motion (yaw, x, y) was fitted to their own points and
+        # stays as it is.
+        box_T = off_plane_part(ego_T @ np.linalg.inv(res.ego_T)) @ box_T
+    if cfg.keep.vertical_offsets:
+        box_T[:, 2, 3] += vertical_offsets(prep.pc1, tight, box_T, kept, index, prep.normals2)
     flow = rigid_flow(pair.pc1, finite, ego_T, box_T, point_box)
     timings["polish_and_flow"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_all

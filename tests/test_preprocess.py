@@ -436,3 +436,29 @@ def test_preprocess_real_argoverse2_pair(shared_data):
     # Most moving points are objects above the ground, so the ground removal must keep them.
     dyn_kept = np.count_nonzero(pair.dynamic & out.crop1 & ~out.ground1)
     assert dyn_kept >= 0.8 * np.count_nonzero(pair.dynamic & out.crop1)
+
+
+def test_normals_at_selected_rows_match_the_all_rows_estimate():
+    # A scan-like cloud: a wall, a floor and a sphere, so neighbourhoods differ in shape.
+    rng = np.random.default_rng(4)
+    wall = np.c_[np.full(1500, 6.0), rng.uniform(-4, 4, 1500), rng.uniform(-1.5, 1.5, 1500)]
+    floor = np.c_[rng.uniform(0, 6, 1500), rng.uniform(-4, 4, 1500), np.full(1500, -1.6)]
+    v = rng.normal(size=(1500, 3))
+    ball = np.array([3.0, 2.0, 0.0]) + 0.8 * v / np.linalg.norm(v, axis=1, keepdims=True)
+    pts = np.vstack([wall, floor, ball]).astype(np.float32)
+    rows = np.sort(rng.choice(len(pts), 600, replace=False))
+    for radius in (None, 0.6):
+        every = estimate_normals(pts, knn=20, radius=radius)
+        picked = estimate_normals(pts, knn=20, radius=radius, at=rows)
+        assert picked.shape == (600, 3) and picked.dtype == np.float32
+        assert np.percentile(angle_deg(picked, every[rows]), 99) < 1.0
+        # Same orientation rule: towards the sensor.
+        assert np.all(np.einsum("ij,ij->i", picked, -pts[rows].astype(np.float64)) >= -1e-6)
+    lonely = np.vstack([pts[:50], [[30.0, 0.0, 5.0]]]).astype(np.float32)
+    out = estimate_normals(lonely, knn=20, radius=0.3, at=np.array([50]))
+    assert np.allclose(out[0], -lonely[50] / np.linalg.norm(lonely[50]), atol=1e-5)
+    assert estimate_normals(pts, at=np.zeros(0, dtype=np.int64)).shape == (0, 3)
+    with pytest.raises(ValueError, match="outside"):
+        estimate_normals(pts, at=np.array([len(pts)]))
+    with pytest.raises(ValueError, match="row indices"):
+        estimate_normals(pts, at=np.array([0.5]))

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..ops.boxes import box_point_pairs, points_in_boxes
 from ..ops.knn import NNIndex
+from ..ops.planar_icp import planar_icp
 from ..ops.so3 import yaw_rotation
 from .distance import plane_residual
 
@@ -172,28 +173,6 @@ def fit_rectangle(points: np.ndarray, *, pad: float, min_size=(1.0, 0.8, 1.0), s
     return np.array([*centre, *size, (yaw + np.pi) % (2 * np.pi) - np.pi])
 
 
-def _refine_icp(pts: np.ndarray, target_cloud, centre: np.ndarray, t0: np.ndarray, iterations: int = 20):
-    """Point-to-plane ICP of ``pts (P,3)`` (ego-warped) from the x-y translation ``t0``.
-
-    Returns the motion ``[yaw, tx, ty]`` about ``centre`` (the ego-moved box centre): the ICP
-    transform's yaw and the x-y translation that, with that yaw about ``centre``, reproduces it.
-    """
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
-    T = np.eye(4)
-    T[:2, 3] = t0
-    for dist in (0.5, 0.25, 0.1):
-        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
-        T = np.array(reg.registration_icp(src, target_cloud, dist, T, est,
-                                          reg.ICPConvergenceCriteria(max_iteration=iterations)).transformation)
-    yaw = float(np.arctan2(T[1, 0], T[0, 0]))
-    R = yaw_rotation(yaw)
-    t = (T[:3, :3] @ centre + T[:3, 3]) - R @ centre
-    return np.array([yaw, t[0], t[1]])
-
-
 def residual_seeds(
     points: np.ndarray,
     warped: np.ndarray,
@@ -205,7 +184,7 @@ def residual_seeds(
     mix: float,
     slack: float = 0.2,
     max_points_per_seed: int = 128,
-    target_cloud=None,
+    refine: bool = True,
     ego_T: np.ndarray | None = None,
     segment_labels: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -220,8 +199,8 @@ def residual_seeds(
     points: (n,3) source points (non-ground), source frame. warped: (n,3) the same points moved
     by the current ego transform. index: KD-tree over the target points; tgt_normals: their
     normals. tau: distance truncation (m); mix, slack: see :func:`plane_residual`.
-    target_cloud: an open3d point cloud of the target with normals, for the per-seed ICP that
-    refines the searched translation (coupled x-y and yaw); None skips the refinement.
+    refine: refine each searched translation by a planar point-to-plane ICP (coupled yaw and
+    x-y shift, :func:`~sfl_core.ops.planar_icp.planar_icp`; needs ``ego_T``).
     ego_T: (4,4) the ego transform that produced ``warped`` (to move box centres).
     segment_labels: (n,) precomputed :func:`segments` of ``points`` (computed when None).
     Returns ``boxes (S,7)`` in the source frame, ``motions (S,3)`` ([yaw, tx, ty] of each seed
@@ -271,9 +250,9 @@ def residual_seeds(
             return float(plane_residual(moved, index, tgt_normals, mix=mix, tau=tau, slack=slack).mean())
 
         cost = cost_of(motion)
-        if target_cloud is not None and ego_T is not None:
+        if refine and ego_T is not None:
             icp_rows = inside if len(inside) <= 4 * max_points_per_seed else rng.choice(inside, 4 * max_points_per_seed, replace=False)
-            refined = _refine_icp(warped[icp_rows], target_cloud, centre, t)
+            refined = planar_icp(warped[icp_rows], index, tgt_normals, centre=centre, init=motion)
             c2 = cost_of(refined)
             if c2 < cost:
                 motion, cost = refined, c2

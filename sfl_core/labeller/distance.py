@@ -20,9 +20,15 @@ def plane_residual(
     The neighbour in xyz, then ``sqrt(along^2 + max(0, tangential - slack)^2 + mix |d|^2)``
     capped at ``tau``: point-to-plane near a surface, point-to-point away from it.
     """
-    _, idx = index.query(pts.astype(np.float64))
-    d = pts - index.target[idx, :3]
-    along = (d * tgt_normals[idx]).sum(1)
+    # The result is at least (|d| - slack), so a neighbour farther than tau + slack can only give
+    # tau: bounding the search there changes nothing and lets the tree prune.
+    _, idx = index.query(pts.astype(np.float64), distance_upper_bound=tau + slack)
+    found = idx < index.n
+    out = np.full(len(pts), float(tau))
+    i = idx[found]
+    d = pts[found] - index.target[i, :3]
+    along = (d * tgt_normals[i]).sum(1)
     full = (d * d).sum(1)
     beyond = np.maximum(np.sqrt(np.maximum(full - along * along, 0.0)) - slack, 0.0)
-    return np.minimum(np.sqrt(along * along + beyond * beyond + mix * full), tau)
+    out[found] = np.minimum(np.sqrt(along * along + beyond * beyond + mix * full), tau)
+    return out

@@ -41,6 +41,12 @@ class KeepConfig:
     """A box whose points are more than this share structure is not kept."""
     complete_share: float = 0.3
     """A connected piece of the cloud joins a kept box when this share of it lies in the box."""
+    vertical_offsets: bool = True
+    """Fit a vertical shift per kept box after the ego polish (see :func:`vertical_offsets`)."""
+    complete_eps: float = 0.4
+    """Neighbour distance (m) that connects full-resolution rows into pieces when completing boxes."""
+    complete_reach: float = 3.0
+    """How far (m) beyond a kept box its completion looks for rows."""
     max_size: tuple[float, float, float] = (12.0, 3.5, 4.5)
     """A completed box may not exceed this (l, w, h) in metres (the size of a bus)."""
     min_size: float = 0.3
@@ -108,8 +114,11 @@ def observed_motion(
         rows = np.flatnonzero(pb == k)
         if len(rows) < 5:
             continue
-        if len(rows) > max_points:
+        n_rows = len(rows)
+        if n_rows > max_points:
             rows = rng.choice(rows, max_points, replace=False)
+        # Sums over a subsample stand for the whole box: scale them back up.
+        scale = n_rows / len(rows)
         T = box_T[k]
         moved = points[rows].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
         base = float(cost(moved).sum())
@@ -119,10 +128,11 @@ def observed_motion(
         n = normals[rows, :2].astype(np.float64) @ ego_T[:2, :2].T
         _, axes = np.linalg.eigh(n.T @ n)  # columns: principal directions of the normals, x-y
         for u in axes.T:
+            comp = float(u @ rel[:2])
             shift = np.array([u[0], u[1], 0.0]) * step
             rise = min(float(cost(moved + shift).sum()), float(cost(moved - shift).sum())) - base
-            if rise >= min_rise or rise >= min_mean_rise * len(rows):
-                out[k] += u * float(u @ rel[:2])
+            if rise * scale >= min_rise or rise >= min_mean_rise * len(rows):
+                out[k] += u * comp
     return out
 
 
@@ -154,38 +164,131 @@ def structure_share(points: np.ndarray, segment: np.ndarray, boxes: np.ndarray, 
     return out
 
 
-def complete_boxes(
-    points: np.ndarray, segment: np.ndarray, boxes: np.ndarray, kept: np.ndarray, *,
-    min_share: float, max_size: tuple[float, float, float], margin: float = 0.3,
+def vertical_offsets(
+    points: np.ndarray, boxes: np.ndarray, box_T: np.ndarray, kept: np.ndarray, index, tgt_normals: np.ndarray,
+    *, distances: tuple[float, ...] = (0.3, 0.15), iterations: int = 5, max_offset: float = 0.3,
+    min_support: float = 5.0,
 ) -> np.ndarray:
-    """Grow each kept box over the connected pieces of the cloud it mostly holds, ``(K,7)``.
+    """Vertical shift (m, target frame) that each kept box's points need on top of ``box_T``, ``(K,)``.
 
-    A box fitted on motion evidence covers the faces that show the motion (a car's rear face),
-    not the faces that slide along themselves (its sides), yet the whole object moves. Every
-    piece (``segment`` label, -1 = none) with at least ``min_share`` of its points inside the box
-    (grown by ``margin``) is merged in, unless the result would exceed ``max_size`` (l, w, h),
-    which keeps walls and hedges out. The heading is kept; centre and extents are refitted.
+    The box motion is a yaw and an x-y shift after the ego motion, but a vehicle on a grade, or
+    a road that bends up or down, also rises or sinks relative to the sensor: a few centimetres per
+    scan, which every point of the box carries into its flow error. The shift is the robust
+    point-to-plane least-squares fit of a single offset along z (Tukey weights of width half the
+    correspondence distance, the stages of ``distances``), so it is measured by the surfaces that
+    face up or down (roof, bonnet, boot) and is zero where there are none: a box whose summed
+    weight of ``n_z^2`` stays below ``min_support`` keeps no shift.
 
-    points: (n,3) sampled source points; segment: (n,) int labels. boxes: (K,7); kept: (K,) bool.
+    points: (n,3) sampled source points, source frame. boxes: (K,7); box_T: (K,4,4) composed
+    transforms; kept: (K,) bool. index: KD-tree over the target points; tgt_normals: their normals.
     """
-    out = boxes.copy()
+    K = len(boxes)
+    out = np.zeros(K)
     if not kept.any():
         return out
-    lab = segment
-    ids, totals = np.unique(lab[lab >= 0], return_counts=True)
-    total = dict(zip(ids.tolist(), totals.tolist()))
+    pb = points_in_boxes(points.astype(np.float64), boxes)
+    tgt = index.target[:, :3]
+    for k in np.flatnonzero(kept):
+        rows = np.flatnonzero(pb == k)
+        if len(rows) < 5:
+            continue
+        T = box_T[k]
+        moved = points[rows].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        tz = 0.0
+        for dist in distances:
+            kw = dist / 2.0
+            for _ in range(iterations):
+                y = moved + np.array([0.0, 0.0, tz])
+                _, idx = index.query(y, distance_upper_bound=dist)
+                ok = idx < index.n
+                if ok.sum() < 5:
+                    break
+                n = tgt_normals[idx[ok]]
+                r = ((y[ok] - tgt[idx[ok]]) * n).sum(1)
+                w = np.where(np.abs(r) < kw, (1.0 - (r / kw) ** 2) ** 2, 0.0)
+                support = float((w * n[:, 2] ** 2).sum())
+                if support < min_support:
+                    break
+                step = -float((w * n[:, 2] * r).sum()) / support
+                tz = float(np.clip(tz + step, -max_offset, max_offset))
+                if abs(step) < 1e-4:
+                    break
+        out[k] = tz
+    return out
+
+
+def complete_boxes(
+    points: np.ndarray, boxes: np.ndarray, kept: np.ndarray, *,
+    eps: float, min_share: float, max_size: tuple[float, float, float], headings: np.ndarray | None = None,
+    margin: float = 0.3, reach: float = 3.0, min_points: int = 3,
+    box_T: np.ndarray | None = None, ego_T: np.ndarray | None = None,
+    cost: Callable[[np.ndarray], np.ndarray] | None = None, min_gain: float = 0.05, max_probe: int = 128,
+) -> np.ndarray:
+    """Grow each kept box over the connected pieces of the full-resolution cloud it mostly holds, ``(K,7)``.
+
+    A box fitted on motion evidence covers the faces that show the motion (a car's rear face),
+    not the faces that slide along themselves (its sides and roof), yet the whole object moves;
+    and a box fitted on a sample misses the object's extreme rows. So the non-ground rows within
+    ``reach`` metres of the box are split into connected pieces (DBSCAN, ``eps`` m, at full
+    resolution, where a vehicle is one piece), and every piece with at least ``min_share`` of
+    its rows inside the box (grown by ``margin``) is merged in, unless the result would exceed
+    ``max_size`` (l, w, h), which keeps walls and hedges out.
+
+    points: (N,3) full-resolution non-ground source rows (finite), source frame, z up.
+    boxes: (K,7) source frame; kept: (K,) bool (only kept boxes are grown).
+    headings: optional (K,) yaw (rad) to measure the grown extents along (e.g. the direction a
+    box moves, which for a vehicle is its length, where the fitted heading of one visible face
+    can be a quarter turn off); NaN or None keeps the box's own yaw.
+    box_T, ego_T, cost: when given, a nearby piece that lies mostly outside the box also joins
+    when it moves with the box: its mean ``cost`` (distance to the target, ``(P,3) -> (P,)``)
+    under the box's transform ``box_T[k]`` is at least ``min_gain`` metres below that under the
+    ego transform (a vehicle's far half, split from its near half by a gap in the scan, is
+    explained by the same motion; a static neighbour is not). At most ``max_probe`` rows of a
+    piece are scored.
+    Returns the grown boxes (the others unchanged).
+    """
+    import open3d as o3d
+
+    out = boxes.copy()
+    if not kept.any() or len(points) == 0:
+        return out
+    p64 = points.astype(np.float64)
     for k in np.flatnonzero(kept):
         b = boxes[k]
-        inside = points_in_boxes(points.astype(np.float64), b[None], margin=margin) == 0
-        take = inside.copy()
-        segs, counts = np.unique(lab[inside & (lab >= 0)], return_counts=True)
-        for sid, cnt in zip(segs.tolist(), counts.tolist()):
-            if cnt >= min_share * total[sid]:
-                take |= lab == sid
-        if take.sum() == inside.sum():
+        radius = 0.5 * float(np.hypot(b[3], b[4])) + reach
+        zlo, zhi = b[2] - b[5] / 2 - 0.5, b[2] + b[5] / 2 + 0.5
+        near = np.flatnonzero((np.hypot(p64[:, 0] - b[0], p64[:, 1] - b[1]) < radius)
+                              & (p64[:, 2] > zlo) & (p64[:, 2] < zhi))
+        if len(near) < min_points:
             continue
-        c, s_ = np.cos(b[6]), np.sin(b[6])
-        d = points[take].astype(np.float64) - b[:3]
+        region = p64[near]
+        inside = points_in_boxes(region, b[None], margin=margin) == 0
+        if not inside.any():
+            continue
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(region))
+        lab = np.asarray(pcd.cluster_dbscan(eps=eps, min_points=min_points), dtype=np.int64)
+        take = inside.copy()
+        ids = np.unique(lab[inside & (lab >= 0)])
+        for sid in ids.tolist():
+            piece = lab == sid
+            if (piece & inside).sum() >= min_share * piece.sum():
+                take |= piece
+        if cost is not None and box_T is not None and ego_T is not None:
+            rng = np.random.default_rng(0)
+            for sid in np.unique(lab[(lab >= 0) & ~take]).tolist():
+                rows = np.flatnonzero(lab == sid)
+                if len(rows) < 5:
+                    continue
+                if len(rows) > max_probe:
+                    rows = rng.choice(rows, max_probe, replace=False)
+                q = region[rows]
+                as_box = float(cost(q @ box_T[k][:3, :3].T + box_T[k][:3, 3]).mean())
+                as_ego = float(cost(q @ ego_T[:3, :3].T + ego_T[:3, 3]).mean())
+                if as_ego - as_box >= min_gain:
+                    take |= lab == sid
+        yaw = b[6] if headings is None or not np.isfinite(headings[k]) else float(headings[k])
+        c, s_ = np.cos(yaw), np.sin(yaw)
+        d = region[take] - b[:3]
         q = np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1], d[:, 2]], 1)
         lo, hi = q.min(0), q.max(0)
         size = hi - lo
@@ -193,7 +296,8 @@ def complete_boxes(
             continue
         mid = 0.5 * (lo + hi)
         out[k, :3] = b[:3] + np.array([c * mid[0] - s_ * mid[1], s_ * mid[0] + c * mid[1], mid[2]])
-        out[k, 3:6] = np.maximum(size, b[3:6] * 0 + 0.3)
+        out[k, 3:6] = np.maximum(size, 0.3)
+        out[k, 6] = (yaw + np.pi) % (2 * np.pi) - np.pi
     return out
 
 

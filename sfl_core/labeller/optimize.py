@@ -68,8 +68,9 @@ ALPHA_RULES = ("fixed", "anneal", "paper", "official")
 class OptimizeConfig:
     """Optimiser settings and loss weights."""
 
-    iterations: int = 300
-    """Maximum Adam iterations."""
+    iterations: int = 150
+    """Maximum Adam iterations (measured: 150 is as accurate as 300 on the tuning pairs and
+    synthetic scenes; 100-120 lose on the AV2 pair's movers)."""
     lr: float = 0.015
     """Base learning rate (box centre, size, heading, motion translation)."""
     lr_ego: float = 0.002
@@ -248,8 +249,11 @@ def optimize_motion(
     f32 = torch.float32
     S = torch.as_tensor(np.ascontiguousarray(src), dtype=f32)  # (n, 3)
     NS = torch.as_tensor(np.ascontiguousarray(src_normals), dtype=f32)
-    T = torch.as_tensor(np.ascontiguousarray(tgt), dtype=f32)  # (m, 3)
-    NT = torch.as_tensor(np.ascontiguousarray(tgt_normals), dtype=f32)
+    # Searches stop at tau + slack, beyond which every distance is capped at tau anyway (the
+    # distance is at least |d| - slack); "no neighbour" (index m) points at a far sentinel row,
+    # which costs exactly tau and pulls nothing.
+    T = torch.as_tensor(np.concatenate([tgt, np.full((1, 3), 1e4)]), dtype=f32)  # (m+1, 3)
+    NT = torch.as_tensor(np.concatenate([tgt_normals, [[0.0, 0.0, 1.0]]]), dtype=f32)
     R0 = torch.as_tensor(ego_T0[:3, :3], dtype=f32)
     t0 = torch.as_tensor(ego_T0[:3, 3], dtype=f32)
     A = torch.as_tensor(anchors, dtype=f32).reshape(K, 7)
@@ -257,6 +261,7 @@ def optimize_motion(
     mix = config.point_to_point
     slack = config.tangential_slack
     tau = config.truncation
+    bound = tau + slack
 
     # Parameters.
     w_e = torch.zeros(3, dtype=f32, requires_grad=True)
@@ -276,7 +281,7 @@ def optimize_motion(
     ]
     if config.motion_solver == "adam":
         groups += [{"params": [tk], "lr": config.lr}, {"params": [theta], "lr": config.lr * 0.2}]
-    opt = torch.optim.Adam(groups, foreach=True)
+    opt = torch.optim.Adam(groups, fused=True)
     base_lr = [g["lr"] for g in groups]
 
     def ego():
@@ -339,13 +344,13 @@ def optimize_motion(
 
         if it % config.nn_every == 0 or new_candidates:
             with torch.no_grad():
-                idx_bg = torch.as_tensor(index.query(Se.detach().numpy())[1])
+                idx_bg = torch.as_tensor(index.query(Se.detach().numpy(), distance_upper_bound=bound)[1])
                 if K and cand.numel():
                     active = cand_valid & (w > 1e-3)
                     idx_fg = idx_bg[cand_safe].clone()
                     if bool(active.any()):
                         q = Sb.detach()[active].numpy()
-                        idx_fg[active] = torch.as_tensor(index.query(q)[1])
+                        idx_fg[active] = torch.as_tensor(index.query(q, distance_upper_bound=bound)[1])
                     if config.motion_solver == "gauss-newton":
                         step = _gauss_newton_motion(
                             Sb.detach(), T[idx_fg], NT[idx_fg], (ce + shift).detach(),

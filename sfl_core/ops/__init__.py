@@ -27,6 +27,8 @@ from .boxes import tighten_boxes as tighten_boxes
 from .boxes import yaw_to_matrix as yaw_to_matrix
 from .knn import NNIndex as NNIndex
 from .knn import nearest as nearest
+from .planar_icp import apply_planar_motion as apply_planar_motion
+from .planar_icp import planar_icp as planar_icp
 from .so3 import hat as hat
 from .so3 import is_rigid as is_rigid
 from .so3 import make_transform as make_transform
@@ -51,6 +53,8 @@ __all__ = [
     "is_rigid",
     "make_transform",
     "nearest",
+    "apply_planar_motion",
+    "planar_icp",
     "points_in_boxes",
     "points_in_boxes_mask",
     "points_to_box_frame",

@@ -15,13 +15,19 @@ def estimate_normals(
     knn: int = 30,
     radius: float | None = None,
     sensor_origin: Sequence[float] = (0.0, 0.0, 0.0),
+    at: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Estimate ``(N,3) float32`` unit normals with Open3D, each pointing towards the sensor.
+    """Estimate ``(N,3) float32`` unit normals, each pointing towards the sensor.
 
     points: (N,3) float32 (any float accepted), lidar frame, metres; every row must be finite.
     knn: neighbours per point (Open3D KNN search); with ``radius`` it is the hybrid search's max_nn.
     radius: when given, neighbours are the (at most ``knn``) points within this many metres.
     sensor_origin: (3,) sensor position in the same frame as ``points``.
+    at: optional ``(M,)`` int row indices into ``points``: return ``(M,3)`` normals of just those
+    rows, each still from its neighbourhood in the whole cloud. This is how a sampled cloud gets
+    the normals of the dense scan without paying for every row: Open3D estimates all rows, so
+    the subset is computed here instead (a scipy KD-tree and batched 3x3 eigen-decompositions,
+    the same principal-component normal; the tests compare the two).
 
     Orientation: every returned normal n at point p satisfies dot(n, sensor_origin - p) >= 0.
     Degenerate neighbourhoods (fewer than 3 points in the cloud or within ``radius``, or a
@@ -39,17 +45,22 @@ def estimate_normals(
     n_bad = int(np.count_nonzero(~np.isfinite(pts).all(axis=1)))
     if n_bad:
         raise ValueError(f"points has {n_bad} rows with non-finite coordinates; drop them before estimating normals")
-    if pts.shape[0] == 0:
+    rows = None
+    if at is not None:
+        rows = np.asarray(at)
+        if rows.ndim != 1 or not (np.issubdtype(rows.dtype, np.integer) or rows.size == 0):
+            raise ValueError(f"normals 'at' must be a 1-D array of row indices, got shape {rows.shape}, dtype {rows.dtype}")
+        rows = rows.astype(np.int64)
+        if rows.size and (rows.min() < 0 or rows.max() >= pts.shape[0]):
+            raise ValueError(f"normals 'at' holds row indices outside 0..{pts.shape[0] - 1}")
+    if pts.shape[0] == 0 or (rows is not None and rows.size == 0):
         return np.zeros((0, 3), dtype=np.float32)
 
     p64 = pts.astype(np.float64)
+    if rows is not None:
+        return _normals_at(p64, rows, knn=int(knn), radius=radius, origin=origin)
     to_sensor = origin - p64  # (N, 3)
-    dist = np.linalg.norm(to_sensor, axis=1)
-    fallback = np.zeros_like(p64)
-    fallback[:, 2] = 1.0
-    away = dist > 1e-9
-    fallback[away] = to_sensor[away] / dist[away, None]
-
+    fallback = _fallback(to_sensor)
     if pts.shape[0] < 3:
         return fallback.astype(np.float32)
 
@@ -62,15 +73,30 @@ def estimate_normals(
         param = o3d.geometry.KDTreeSearchParamHybrid(radius=float(radius), max_nn=int(knn))
     cloud.estimate_normals(param)
     normals = np.asarray(cloud.normals, dtype=np.float64).copy()  # (N, 3)
-
-    length = np.linalg.norm(normals, axis=1)
-    bad = ~np.isfinite(length) | (length < 0.5)
+    bad = None
     if radius is not None:
         from scipy.spatial import cKDTree
 
         # Open3D returns a silent default of +z when a radius holds fewer than 3 points.
         counts = cKDTree(p64).query_ball_point(p64, r=float(radius), return_length=True)
-        bad |= counts < 3
+        bad = counts < 3
+    return _finish(normals, to_sensor, fallback, bad)
+
+
+def _fallback(to_sensor: np.ndarray) -> np.ndarray:
+    """Unit directions to the sensor (+z for a point at the sensor), ``(N,3)`` float64."""
+    dist = np.linalg.norm(to_sensor, axis=1)
+    fallback = np.zeros_like(to_sensor)
+    fallback[:, 2] = 1.0
+    away = dist > 1e-9
+    fallback[away] = to_sensor[away] / dist[away, None]
+    return fallback
+
+
+def _finish(normals: np.ndarray, to_sensor: np.ndarray, fallback: np.ndarray, bad: np.ndarray | None) -> np.ndarray:
+    """Normalise, replace degenerate rows by ``fallback`` and orient towards the sensor."""
+    length = np.linalg.norm(normals, axis=1)
+    bad = ~np.isfinite(length) | (length < 0.5) | (False if bad is None else bad)
     good = ~bad
     normals[good] /= length[good, None]
     normals[bad] = fallback[bad]
@@ -78,3 +104,26 @@ def estimate_normals(
     flip = np.einsum("ij,ij->i", normals, to_sensor) < 0
     normals[flip] *= -1.0
     return normals.astype(np.float32)
+
+
+def _normals_at(p64: np.ndarray, rows: np.ndarray, *, knn: int, radius: float | None, origin: np.ndarray) -> np.ndarray:
+    """Principal-component normals of ``p64[rows]`` from their neighbourhoods in ``p64``."""
+    from scipy.spatial import cKDTree
+
+    q = p64[rows]  # (M, 3)
+    to_sensor = origin - q
+    fallback = _fallback(to_sensor)
+    k = min(knn, p64.shape[0])
+    ub = np.inf if radius is None else float(radius)
+    dist, nbr = cKDTree(p64).query(q, k=k, distance_upper_bound=ub)  # (M, k), missing = len(p64)
+    dist, nbr = dist.reshape(len(q), k), nbr.reshape(len(q), k)
+    found = np.isfinite(dist)  # (M, k)
+    count = found.sum(axis=1)
+    nb = p64[np.where(found, nbr, 0)]  # (M, k, 3)
+    wgt = found[..., None].astype(np.float64)
+    mean = (nb * wgt).sum(axis=1) / np.maximum(count, 1)[:, None]
+    centred = (nb - mean[:, None]) * wgt
+    cov = np.einsum("mki,mkj->mij", centred, centred)  # (M, 3, 3)
+    _, vec = np.linalg.eigh(cov)  # ascending eigenvalues
+    normals = vec[:, :, 0].copy()
+    return _finish(normals, to_sensor, fallback, count < 3)

@@ -53,7 +53,7 @@ class PreprocessConfig:
     normals_radius: float | None = None
     """Neighbourhood radius of the normals; None = plain KNN."""
     normals_before_sampling: bool = True
-    """Estimate normals on all kept points (denser neighbourhoods) and then pick the sampled rows;
+    """Estimate the sampled rows' normals from their neighbourhoods among all kept points (denser);
     False estimates them on the sampled points only (faster, noisier)."""
     sensor_origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Where normals point towards: the sensor in the points' frame."""
@@ -258,10 +258,15 @@ def preprocess(pair: ScanPair, config: PreprocessConfig | str = "argoverse2") ->
         t = time.perf_counter()
         sampled = pts[idx]
         if cfg.normals_before_sampling:
-            all_normals = estimate_normals(
-                pts[kept_rows], knn=cfg.normals_knn, radius=cfg.normals_radius, sensor_origin=cfg.sensor_origin
+            rows = np.searchsorted(kept_rows, idx)
+            # Open3D's all-rows estimate is the faster one when most rows are wanted anyway.
+            subset = len(idx) < len(kept_rows) // 2
+            normals = estimate_normals(
+                pts[kept_rows], knn=cfg.normals_knn, radius=cfg.normals_radius, sensor_origin=cfg.sensor_origin,
+                at=rows if subset else None,
             )
-            normals = all_normals[np.searchsorted(kept_rows, idx)]
+            if not subset:
+                normals = normals[rows]
         else:
             normals = estimate_normals(
                 sampled, knn=cfg.normals_knn, radius=cfg.normals_radius, sensor_origin=cfg.sensor_origin

@@ -1,0 +1,106 @@
+"""Single labeller steps against known answers: the bounded distance, box completion, vertical
+offsets and the off-plane part of the ego polish."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from sfl_core.labeller.distance import plane_residual
+from sfl_core.labeller.flow import complete_boxes, vertical_offsets
+from sfl_core.ops import NNIndex, make_transform, so3_exp, yaw_rotation
+from sfl_core.pipeline import off_plane_part
+from sfl_core.preprocess import estimate_normals
+
+
+def naive_residual(pts, tgt, nrm, *, mix, tau, slack):
+    """The distance of ``plane_residual`` with an unbounded neighbour search (the oracle)."""
+    _, idx = cKDTree(tgt).query(pts)
+    d = pts - tgt[idx]
+    along = (d * nrm[idx]).sum(1)
+    full = (d * d).sum(1)
+    beyond = np.maximum(np.sqrt(np.maximum(full - along**2, 0)) - slack, 0)
+    return np.minimum(np.sqrt(along**2 + beyond**2 + mix * full), tau)
+
+
+@pytest.mark.parametrize("tau,slack", [(0.5, 0.2), (0.3, 0.0), (0.2, 0.5)])
+def test_bounded_search_gives_the_unbounded_distance(tau, slack):
+    rng = np.random.default_rng(0)
+    tgt = rng.uniform(-5, 5, (2000, 3))
+    nrm = rng.normal(size=(2000, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    pts = rng.uniform(-6, 6, (3000, 3))  # many far from any target point
+    got = plane_residual(pts, NNIndex(tgt), nrm, mix=0.01, tau=tau, slack=slack)
+    np.testing.assert_allclose(got, naive_residual(pts, tgt, nrm, mix=0.01, tau=tau, slack=slack), atol=1e-12)
+    assert (got == tau).any() and (got < tau).any()
+
+
+def vehicle(rng, x0, length=4.5, gap=(1.8, 2.4), n=2000):
+    """Rear face and roof of a car, and the side of its front half, with a gap across roof and
+    side (a windscreen and a window pillar the LiDAR does not return)."""
+    rear = np.c_[np.full(n // 2, x0), rng.uniform(-0.9, 0.9, n // 2), rng.uniform(-1.5, -0.2, n // 2)]
+    u = rng.uniform(0, length, n)
+    u = u[(u < gap[0]) | (u > gap[1])][: n // 2]
+    roof = np.c_[x0 + u, rng.uniform(-0.9, 0.9, len(u)), np.full(len(u), -0.2)]
+    side = np.c_[x0 + rng.uniform(gap[1], length, n // 4), np.full(n // 4, -0.9), rng.uniform(-1.5, -0.2, n // 4)]
+    return np.vstack([rear, roof, side])
+
+
+def test_completion_joins_the_far_half_that_moves_with_the_box_but_not_a_static_neighbour():
+    rng = np.random.default_rng(1)
+    car = vehicle(rng, 10.0)
+    post = np.c_[rng.uniform(15.6, 15.8, 300), rng.uniform(-0.1, 0.1, 300), rng.uniform(-1.5, 0.5, 300)]
+    src = np.vstack([car, post])
+    motion = np.array([1.0, 0.0, 0.0])
+    moved_car = car + motion
+    tgt = np.vstack([moved_car, post])  # the car moved 1 m, the post stayed
+    index = NNIndex(tgt)
+    nrm = estimate_normals(tgt.astype(np.float32), knn=15)
+    ego = np.eye(4)
+    box_T = make_transform(np.eye(3), motion)[None]
+    box = np.array([[10.9, 0.0, -0.85, 1.8, 1.9, 1.4, 0.0]])  # only the near half of the car
+
+    def cost(p):
+        return plane_residual(p, index, nrm, mix=0.01, tau=0.5)
+
+    kept = np.array([True])
+    plain = complete_boxes(src, box, kept, eps=0.3, min_share=0.3, max_size=(12, 3.5, 4.5))
+    assert plain[0, 3] < 2.5  # the far half is a separate piece lying outside the box
+    grown = complete_boxes(src, box, kept, eps=0.3, min_share=0.3, max_size=(12, 3.5, 4.5),
+                           box_T=box_T, ego_T=ego, cost=cost)
+    assert 4.3 < grown[0, 3] < 4.8  # the whole car
+    lo = grown[0, 0] - grown[0, 3] / 2
+    hi = grown[0, 0] + grown[0, 3] / 2
+    assert lo < 10.05 and 14.4 < hi < 15.5  # but not the post at 15.7
+    # A box that is not kept is left alone.
+    np.testing.assert_array_equal(complete_boxes(src, box, np.array([False]), eps=0.3, min_share=0.3,
+                                                 max_size=(12, 3.5, 4.5)), box)
+
+
+def test_vertical_offsets_fit_a_rise_seen_by_up_facing_surfaces_only():
+    rng = np.random.default_rng(2)
+    car = vehicle(rng, 10.0, gap=(2.0, 2.0))
+    rear_only = car[np.isclose(car[:, 0], 10.0)]
+    box = np.array([[12.25, 0.0, -0.85, 4.6, 1.9, 1.4, 0.0]])
+    T = make_transform(np.eye(3), np.array([1.0, 0.0, 0.0]))[None]
+    for pts, rise, want in ((car, 0.06, 0.06), (rear_only, 0.06, 0.0)):
+        tgt = pts + np.array([1.0, 0.0, rise])
+        index = NNIndex(tgt)
+        nrm = estimate_normals(tgt.astype(np.float32), knn=15)
+        got = vertical_offsets(pts, box, T, np.array([True]), index, nrm)
+        assert abs(got[0] - want) < 0.01
+    assert vertical_offsets(car, box, T, np.array([False]), index, nrm)[0] == 0.0
+
+
+def test_off_plane_part_keeps_roll_pitch_and_height_only():
+    planar = make_transform(yaw_rotation(0.2), np.array([0.5, -0.3, 0.0]))
+    np.testing.assert_allclose(off_plane_part(planar), np.eye(4), atol=1e-12)
+    tilt = make_transform(so3_exp(np.array([0.01, -0.02, 0.0])), np.array([0.0, 0.0, 0.04]))
+    np.testing.assert_allclose(off_plane_part(tilt), tilt, atol=5e-4)  # less its 1e-4 of yaw
+    # A polish correction is small: a few mrad of yaw with cm of shift on top of the tilt.
+    small = make_transform(yaw_rotation(0.004), np.array([0.02, -0.01, 0.0]))
+    got = off_plane_part(tilt @ small)
+    assert np.allclose(got[:2, 3], 0) and abs(got[2, 3] - 0.04) < 1e-3
+    assert abs(np.arctan2(got[1, 0], got[0, 0])) < 1e-4
+    np.testing.assert_allclose(got[:3, :3], tilt[:3, :3], atol=1e-4)
