@@ -62,9 +62,12 @@ class AnchorConfig:
     """Translation search half-width (m) for a seed's initial motion (20 m/s at 10 Hz)."""
     seed_min_gain: float = 0.03
     """A seed is kept only if its best motion lowers the truncated NN cost by this much (m)."""
-    seed_overlap: float = 0.3
+    seed_overlap: float = 0.0
     """Grid anchors covering more than this share of a seed's footprint (or the seed more than
-    this share of theirs) are dropped in favour of the seed."""
+    this share of theirs) are dropped in favour of the seed. 0 = any overlap: a grid anchor over
+    part of a seeded vehicle takes some of its points and competes with the seed for the rest
+    (measured on the synthetic scenes: 0.3 -> 0 finds 31 instead of 30 of 38 movers and halves
+    the mean EPE, as the cars alongside the ego stop losing to a half-covering anchor)."""
     max_seeds: int = 40
     """At most this many seeds (the largest clusters first)."""
     segment_eps: float = 0.6
