@@ -94,7 +94,8 @@ def polish_ego(
     T = ego_T.copy()
     for dist in config.distances:
         est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
-        res = reg.registration_icp(src, tgt, dist, T, est, reg.ICPConvergenceCriteria(max_iteration=config.iterations))
+        res = reg.registration_icp(src, tgt, dist, T, est, reg.ICPConvergenceCriteria(
+            relative_fitness=config.tolerance, relative_rmse=config.tolerance, max_iteration=config.iterations))
         T = np.array(res.transformation)
     U, _, Vt = np.linalg.svd(T[:3, :3])
     T[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt

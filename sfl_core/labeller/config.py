@@ -26,6 +26,10 @@ class PolishConfig:
     """Correspondence distances (m) of the ICP stages."""
     iterations: int = 30
     """Iterations per stage."""
+    tolerance: float = 1e-4
+    """A stage stops once fitness and inlier RMSE change by less than this (relative). Measured:
+    1e-4 takes 0.1-0.2 s off the polish against Open3D's 1e-6 at the same accuracy (the initial
+    ego ICP keeps 1e-6: 1e-4 there lost the ego motion of one synthetic scene)."""
     crop_limit: float = 40.0
     """Only rows with max(|x|, |y|) below this (m) take part."""
 
