@@ -178,7 +178,7 @@ def estimate(
                    tau=cfg.optimize.truncation, slack=cfg.optimize.tangential_slack)
     observed = observed_motion(prep.pc1, prep.normals1, res.boxes, box_T0, res.ego_T, cost,
                                step=cfg.keep.observe_step, min_rise=cfg.keep.observe_rise,
-                               min_mean_rise=cfg.keep.observe_mean_rise)
+                               min_mean_rise=cfg.keep.observe_mean_rise, min_rows=cfg.keep.observe_min_rows)
     structure = structure_share(prep.pc1, seg, res.boxes, max_extent=cfg.keep.structure_extent)
     kept, tight, counts = select_boxes(nonground, res.boxes, res.motion_prob, cfg.keep, observed=observed,
                                        structure=structure)

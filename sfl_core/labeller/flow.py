@@ -58,6 +58,9 @@ class KeepConfig:
     e.g. 15 points each fitting 0.1 m worse."""
     observe_mean_rise: float = 0.05
     """... or this mean rise per point (m)."""
+    observe_min_rows: int = 10
+    """The mean-rise criterion needs at least this many sampled points in the box (measured: 10
+    drops two false movers of 6 and 8 sampled points on the AV2 pair, no change elsewhere)."""
     min_observed_motion: float = 0.1
     """A kept box must move at least this far (m, x-y, relative to the ego motion) along its
     observable directions; boxes whose motion lies only along unobservable directions stay static."""
@@ -90,13 +93,15 @@ def observed_motion(
     min_rise: float,
     min_mean_rise: float = np.inf,
     max_points: int = 256,
+    min_rows: int = 1,
 ) -> np.ndarray:
     """Each box's x-y motion restricted to the directions the scans can observe, ``(K,2)``.
 
     The motion of a box is observable along a direction when moving its points a little that way
     (``step`` metres, both senses) makes them fit the target clearly worse: the summed ``cost``
     over its points rises by at least ``min_rise`` metres, or by ``min_mean_rise`` per point
-    (far objects have few points, each of them telling). A wall, or a car seen only from the
+    (far objects have few points, each of them telling; but a mean over fewer than ``min_rows``
+    points is noise, so those need the summed rise). A wall, or a car seen only from the
     side, slides along itself for free except where its ends show: the test measures exactly
     that, ends and all. The directions tested are the principal directions of the points'
     normals in x-y (across and along a face); the motion relative to the ego (target frame) keeps
@@ -131,7 +136,7 @@ def observed_motion(
             comp = float(u @ rel[:2])
             shift = np.array([u[0], u[1], 0.0]) * step
             rise = min(float(cost(moved + shift).sum()), float(cost(moved - shift).sum())) - base
-            if rise * scale >= min_rise or rise >= min_mean_rise * len(rows):
+            if rise * scale >= min_rise or (len(rows) >= min_rows and rise >= min_mean_rise * len(rows)):
                 out[k] += u * comp
     return out
 
