@@ -23,7 +23,7 @@ from .labeller.ego import estimate_ego
 from .labeller.fit import MotionFit
 from .labeller.flow import (
     assign_points, box_transforms, complete_boxes, observed_motion, rigid_flow, select_boxes, structure_share,
-    vertical_offsets,
+    ground_rises, vertical_offsets,
 )
 from .labeller.optimize import optimize_motion
 from .ops.boxes import bev_iou
@@ -215,8 +215,10 @@ def estimate(
         # of the correction. Their planar motion (yaw, x, y) was fitted to their own points and
         # stays as it is.
         box_T = off_plane_part(ego_T @ np.linalg.inv(res.ego_T)) @ box_T
-    if cfg.keep.vertical_offsets:
+    if cfg.keep.vertical == "surfaces":
         box_T[:, 2, 3] += vertical_offsets(prep.pc1, tight, box_T, kept, index, prep.normals2)
+    elif cfg.keep.vertical == "ground":
+        box_T[:, 2, 3] += ground_rises(tight, box_T, ego_T, kept, pair.pc2[prep.ground2])
     flow = rigid_flow(pair.pc1, finite, ego_T, box_T, point_box)
     timings["polish_and_flow"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_all

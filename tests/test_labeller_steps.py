@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from sfl_core.labeller.distance import plane_residual
-from sfl_core.labeller.flow import complete_boxes, vertical_offsets
+from sfl_core.labeller.flow import complete_boxes, ground_rises, vertical_offsets
 from sfl_core.ops import NNIndex, make_transform, so3_exp, yaw_rotation
 from sfl_core.pipeline import off_plane_part
 from sfl_core.preprocess import estimate_normals
@@ -104,3 +104,22 @@ def test_off_plane_part_keeps_roll_pitch_and_height_only():
     assert np.allclose(got[:2, 3], 0) and abs(got[2, 3] - 0.04) < 1e-3
     assert abs(np.arctan2(got[1, 0], got[0, 0])) < 1e-4
     np.testing.assert_allclose(got[:3, :3], tilt[:3, :3], atol=1e-4)
+
+
+def test_ground_rises_follow_the_road_gradient():
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-30, 30, (20000, 2))
+    grad = np.array([0.03, -0.015])
+    ground = np.c_[xy, xy @ grad - 1.7]
+    # The road under the cars is hidden from the sensor: cut a hole around each one.
+    boxes = np.array([[12.0, 3.0, -1.0, 4.5, 1.9, 1.5, 0.0], [-8.0, -4.0, -1.0, 4.5, 1.9, 1.5, 0.0]])
+    for b in boxes:
+        ground = ground[np.hypot(ground[:, 0] - b[0], ground[:, 1] - b[1]) > 3.0]
+    ego = make_transform(yaw_rotation(0.01), np.array([1.0, 0.1, 0.0]))
+    moves = np.array([[1.2, -0.1, 0.0], [-0.8, 0.3, 0.0]])
+    box_T = np.stack([make_transform(np.eye(3), m) @ ego for m in moves])
+    got = ground_rises(boxes, box_T, ego, np.array([True, True]), ground)
+    np.testing.assert_allclose(got, moves[:, :2] @ grad, atol=2e-3)
+    assert ground_rises(boxes, box_T, ego, np.array([True, False]), ground)[1] == 0.0
+    # No road around a box: no rise.
+    assert ground_rises(boxes, box_T, ego, np.array([True, True]), ground[:10]).tolist() == [0.0, 0.0]

@@ -41,8 +41,10 @@ class KeepConfig:
     """A box whose points are more than this share structure is not kept."""
     complete_share: float = 0.3
     """A connected piece of the cloud joins a kept box when this share of it lies in the box."""
-    vertical_offsets: bool = True
-    """Fit a vertical shift per kept box after the ego polish (see :func:`vertical_offsets`)."""
+    vertical: str = "ground"
+    """How kept boxes get their rise relative to the ego motion after the ego polish: "ground"
+    (with the road's gradient, :func:`ground_rises`), "surfaces" (fitted on their up-facing
+    surfaces, :func:`vertical_offsets`) or "none"."""
     complete_eps: float = 0.4
     """Neighbour distance (m) that connects full-resolution rows into pieces when completing boxes."""
     complete_reach: float = 3.0
@@ -219,6 +221,47 @@ def vertical_offsets(
                 if abs(step) < 1e-4:
                     break
         out[k] = tz
+    return out
+
+
+def ground_rises(
+    boxes: np.ndarray, box_T: np.ndarray, ego_T: np.ndarray, kept: np.ndarray, ground_points: np.ndarray,
+    *, radius: float = 6.0, min_points: int = 30,
+) -> np.ndarray:
+    """How far (m) each kept box rises with the ground it drives on, relative to the ego motion, ``(K,)``.
+
+    A vehicle rides on the road: when it moves by ``d`` (x-y, relative to the ego motion) over a
+    road of gradient ``g``, it rises by ``g . d`` in the sensor frame, which its box motion (a yaw
+    and an x-y shift after the ego) cannot express. The gradient is a least-squares plane through
+    the target's ground rows within ``radius`` metres of the box's two positions (the road around
+    a vehicle is visible even where the vehicle hides it); fewer than ``min_points`` rows there
+    give no rise.
+
+    boxes: (K,7) source frame; box_T: (K,4,4) composed transforms; ego_T: (4,4); kept: (K,) bool.
+    ground_points: (G,3) the target scan's ground rows, target frame.
+    """
+    K = len(boxes)
+    out = np.zeros(K)
+    if not kept.any() or len(ground_points) < min_points:
+        return out
+    g = ground_points.astype(np.float64)
+    for k in np.flatnonzero(kept):
+        c = np.append(boxes[k, :3], 1.0)
+        at_ego = (ego_T @ c)[:3]
+        at_box = (box_T[k] @ c)[:3]
+        mid = 0.5 * (at_ego[:2] + at_box[:2])
+        reach = radius + 0.5 * float(np.linalg.norm(at_box[:2] - at_ego[:2]))
+        near = g[np.hypot(g[:, 0] - mid[0], g[:, 1] - mid[1]) < reach]
+        if len(near) < min_points:
+            continue
+        A = np.column_stack([near[:, 0] - mid[0], near[:, 1] - mid[1], np.ones(len(near))])
+        coef = np.linalg.lstsq(A, near[:, 2], rcond=None)[0]
+        for _ in range(2):  # drop rows far off the plane (kerbs, ground-fit leftovers), refit
+            keep = np.abs(A @ coef - near[:, 2]) < 0.15
+            if keep.sum() < min_points:
+                break
+            coef = np.linalg.lstsq(A[keep], near[keep, 2], rcond=None)[0]
+        out[k] = float(coef[:2] @ (at_box[:2] - at_ego[:2]))
     return out
 
 
