@@ -221,3 +221,19 @@ def test_optimize_config_rejects_bad_switches():
         OptimizeConfig(alpha_rule="sideways")
     with pytest.raises(ValueError, match="motion_solver"):
         OptimizeConfig(motion_solver="newton")
+
+
+@pytest.mark.parametrize("vertical", ["surfaces", "none"])
+def test_vertical_modes_run_and_bad_mode_is_refused(tiny, vertical):
+    import torch
+
+    from sfl_core.labeller.config import LABELLER_PRESETS
+    from sfl_core.labeller.flow import KeepConfig
+    from sfl_core.pipeline import estimate
+
+    torch.set_num_threads(1)
+    cfg = LABELLER_PRESETS["fast"]
+    fit = estimate(tiny.pair, dataclasses.replace(cfg, keep=dataclasses.replace(cfg.keep, vertical=vertical)))
+    assert np.isfinite(fit.flow[tiny.pair.valid1]).all()
+    with pytest.raises(ValueError, match="vertical"):
+        KeepConfig(vertical="up")

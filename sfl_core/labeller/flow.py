@@ -11,12 +11,15 @@ get NaN flow. Because every motion is rigid the flow is defined for all rows, no
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Literal
 
 import numpy as np
 
 from ..ops.boxes import bev_nms, points_in_boxes, tighten_boxes
 from ..ops.so3 import make_transform, yaw_rotation
+
+
+VERTICAL_MODES = ("ground", "surfaces", "none")
 
 
 @dataclass(frozen=True)
@@ -41,7 +44,7 @@ class KeepConfig:
     """A box whose points are more than this share structure is not kept."""
     complete_share: float = 0.3
     """A connected piece of the cloud joins a kept box when this share of it lies in the box."""
-    vertical: str = "ground"
+    vertical: Literal["ground", "surfaces", "none"] = "ground"
     """How kept boxes get their rise relative to the ego motion after the ego polish: "ground"
     (with the road's gradient, :func:`ground_rises`), "surfaces" (fitted on their up-facing
     surfaces, :func:`vertical_offsets`) or "none"."""
@@ -66,6 +69,10 @@ class KeepConfig:
     min_observed_motion: float = 0.1
     """A kept box must move at least this far (m, x-y, relative to the ego motion) along its
     observable directions; boxes whose motion lies only along unobservable directions stay static."""
+
+    def __post_init__(self) -> None:
+        if self.vertical not in VERTICAL_MODES:
+            raise ValueError(f"vertical must be one of {VERTICAL_MODES}, got {self.vertical!r}")
 
 
 def box_transforms(ego_T: np.ndarray, boxes: np.ndarray, motion: np.ndarray) -> np.ndarray:
