@@ -5,7 +5,8 @@
 Variants: the adaptive-alpha rules (fixed, anneal, paper, official), the reverse
 target-to-warped term (the paper's delta, read as the second half of a two-sided Chamfer
 distance), the Gauss-Newton motion steps against plain Adam, the residual seeds, and the ego
-polish with and without ground rows. Prints EPE3D / dynamic EPE per case and the synthetic mean.
+polish with and without ground rows, the iteration budget, how grid anchors give way to seeds,
+box completion by motion, and how boxes get their vertical motion. Prints EPE3D / dynamic EPE per case and the synthetic mean.
 """
 
 from __future__ import annotations
@@ -30,6 +31,11 @@ VARIANTS = {
     "adam motions": {"optimize": {"motion_solver": "adam"}},
     "no seeds": {"seeds": False},
     "polish without ground": {"polish": {"with_ground": False}},
+    "300 iterations": {"optimize": {"iterations": 300}},
+    "seed overlap 0.3": {"anchors": {"seed_overlap": 0.3}},
+    "completion by shape only": {"keep": {"complete_by_motion": False}},
+    "vertical surfaces": {"keep": {"vertical": "surfaces"}},
+    "no vertical": {"keep": {"vertical": "none"}},
 }
 
 

@@ -192,7 +192,7 @@ def estimate(
     grown = complete_boxes(nonground, res.boxes, kept, eps=cfg.keep.complete_eps, headings=headings,
                            min_share=cfg.keep.complete_share, max_size=cfg.keep.max_size,
                            reach=cfg.keep.complete_reach, box_T=box_transforms(res.ego_T, res.boxes, motion),
-                           ego_T=res.ego_T, cost=cost)
+                           ego_T=res.ego_T, cost=cost if cfg.keep.complete_by_motion else None)
     if kept.any():
         _, retight, _ = select_boxes(nonground, grown, res.motion_prob, cfg.keep, observed=observed,
                                      structure=structure)

@@ -52,6 +52,9 @@ class KeepConfig:
     """Neighbour distance (m) that connects full-resolution rows into pieces when completing boxes."""
     complete_reach: float = 3.0
     """How far (m) beyond a kept box its completion looks for rows."""
+    complete_by_motion: bool = True
+    """A nearby piece also joins a kept box when the box's motion explains it clearly better than
+    the ego motion (see :func:`complete_boxes`)."""
     max_size: tuple[float, float, float] = (12.0, 3.5, 4.5)
     """A completed box may not exceed this (l, w, h) in metres (the size of a bus)."""
     min_size: float = 0.3
