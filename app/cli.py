@@ -116,7 +116,7 @@ def demo(
     pairs: int = typer.Option(5, "--pairs", min=1, max=100, help="Number of synthetic pairs."),
     preset: str = typer.Option("default", "--preset", help="Synthetic scene preset (tiny, default, benchmark)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the first pair; pair k uses seed + k."),
-    label_preset: str = typer.Option("argoverse2", "--label-preset", help="Labeller preset (kitti, argoverse2, nuscenes, fast)."),
+    label_preset: str = typer.Option("kitti", "--label-preset", help="Labeller preset (kitti, argoverse2, nuscenes, fast)."),
     workers: int = typer.Option(min(_default_workers(), 5), "-j", "--workers", min=1, help="Labelling processes."),
     force: bool = typer.Option(False, "--force", help="Rewrite the demo pairs (and so label them again)."),
     no_serve: bool = typer.Option(False, "--no-serve", help="Only create and label the project; do not start the web tool."),

@@ -96,7 +96,7 @@ def run_demo(
     n_pairs: int = 5,
     preset: str = "default",
     seed: int = 0,
-    label_preset: str = "argoverse2",
+    label_preset: str = "kitti",
     workers: int = 2,
     force: bool = False,
     show_progress: bool = True,

@@ -34,10 +34,13 @@ IMPORT_FORMATS: tuple[str, ...] = ("kitti", "argoverse2", "nuscenes", "folder", 
 
 DEFAULT_PRESETS: dict[str, str] = {
     "kitti": "kitti", "argoverse2": "argoverse2", "nuscenes": "nuscenes", "folder": "argoverse2",
-    "canonical": "argoverse2", "av2-log": "argoverse2", "av2-pair-npz": "argoverse2",
+    "canonical": "kitti", "av2-log": "argoverse2", "av2-pair-npz": "argoverse2",
     "icpflow-npz": "argoverse2", "kitti-egoflow-npz": "kitti", "ddf-xyz": "kitti", "3dsfl-folder": "argoverse2",
 }
-"""Labeller preset recorded for the pairs of each source or pair format (``--preset`` overrides)."""
+"""Labeller preset recorded for the pairs of each source or pair format (``--preset`` overrides).
+Pairs in sfl's own schema (``canonical``, e.g. the synthetic demo pairs) are in a sensor frame with
+the sensor at the origin, which the ``kitti`` preset assumes (``argoverse2`` expects the AV2 ego
+frame, with the sensors 1.35 m ahead of and 1.58 m above its origin)."""
 
 # Bytes per point of the scan formats whose point count follows from the file size.
 _RECORD_BYTES = {"kitti": 16, "nuscenes": 20}
