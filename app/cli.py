@@ -430,7 +430,9 @@ def estimate(
     target: Optional[Path] = typer.Argument(None, help="Target scan, the next frame."),
     out: Path = typer.Option(..., "--out", help="Output .npz (flow, ego_T, boxes, box_T, motion_prob, kept, point_box, dynamic)."),
     pair: Optional[Path] = typer.Option(None, "--pair", help="A pair file or folder instead of SOURCE TARGET."),
-    preset: str = typer.Option("argoverse2", "--preset", help="Labeller preset: kitti, argoverse2, nuscenes or fast."),
+    preset: Optional[str] = typer.Option(
+        None, "--preset",
+        help="Labeller preset: kitti, argoverse2, nuscenes or fast (default: from the input's format)."),
     frame: str = typer.Option("lidar", "--frame", help="Frame of the input AND output: lidar (z up) or camera (y down, z forward)."),
     points: Optional[int] = typer.Option(None, "--points", min=64, help="Points sampled per scan for the fit (preset default 8192)."),
     iters: Optional[int] = typer.Option(None, "--iters", min=0, help="Maximum optimiser iterations."),

@@ -42,8 +42,35 @@ def fit_to_camera(fit):
     )
 
 
+SCAN_PRESETS = {"kitti": "kitti", "argoverse2": "argoverse2", "nuscenes": "nuscenes"}
+"""Labeller preset for scans of each format; any other format (npy, PCD, PLY, ...) gets ``kitti``,
+whose settings assume points in the sensor's own frame."""
+
+
+def default_preset(*, source=None, pair=None) -> str:
+    """The labeller preset that fits the input: by scan format for SOURCE, by pair format for --pair.
+
+    Argoverse 2 sweeps are in the vehicle frame with the lidars 1.35 m ahead of and 1.58 m above
+    its origin (the ``argoverse2`` preset); KITTI, nuScenes and generic scans are in the sensor's
+    frame. Unrecognised inputs fall back to ``kitti`` and fail later, at loading, with the reason.
+    """
+    from app.importer import DEFAULT_PRESETS
+    from sfl_core.io.pairs import detect_pair_format
+    from sfl_core.io.scan import detect_scan_format
+
+    try:
+        if pair is not None:
+            return DEFAULT_PRESETS.get(detect_pair_format(pair), "kitti")
+        return SCAN_PRESETS.get(detect_scan_format(source), "kitti")
+    except (ValueError, OSError):
+        return "kitti"
+
+
 def run_estimate(*, source, target, pair, out, preset, frame, points, iters, seed, threads) -> str:
-    """Load, fit, save; return the one-line summary. Raises ValueError/FileNotFoundError on bad input."""
+    """Load, fit, save; return the one-line summary. Raises ValueError/FileNotFoundError on bad input.
+
+    preset: a labeller preset name, or None to pick one from the input's format (:func:`default_preset`).
+    """
     import torch
 
     from sfl_core.io import load_pair, load_pair_from_scans
@@ -51,6 +78,8 @@ def run_estimate(*, source, target, pair, out, preset, frame, points, iters, see
     from sfl_core.pipeline import estimate
 
     torch.set_num_threads(threads)
+    if preset is None:
+        preset = default_preset(source=source, pair=pair)
     cfg = _with_overrides(preset, points=points, iters=iters, seed=seed)
     out = Path(out)
     if out.suffix != ".npz":

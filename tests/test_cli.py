@@ -192,3 +192,19 @@ def test_estimate_bad_input(tmp_path):
     assert res.exit_code == 2 and "SOURCE and TARGET" in res.output
     res = runner.invoke(app, ["estimate", str(src), str(tgt), "--out", str(tmp_path / "o.npz"), "--preset", "moon"])
     assert res.exit_code == 2 and "unknown labeller preset 'moon'" in res.output
+
+
+def test_estimate_picks_its_preset_from_the_input_format(tmp_path):
+    from app.estimate import default_preset
+    from sfl_core.synthetic import simulate_pair
+
+    assert default_preset(source="scan.bin") == "kitti"
+    assert default_preset(source="sweep.pcd.bin") == "nuscenes"
+    assert default_preset(source="315966265259836000.feather") == "argoverse2"
+    assert default_preset(source="cloud.ply") == "kitti"
+    assert default_preset(source="notes.txt") == "kitti"  # the load then fails with the reason
+    src, tgt = _write_bins(tmp_path, simulate_pair("tiny", seed=2).pair)
+    res = runner.invoke(app, ["estimate", str(src), str(tgt), "--out", str(tmp_path / "o.npz"), "--iters", "5",
+                              "--points", "512"])
+    assert res.exit_code == 0, res.output
+    assert res.output.strip().endswith("preset kitti")
