@@ -28,6 +28,7 @@ from .labeller.flow import (
 from .labeller.optimize import optimize_motion
 from .ops.boxes import bev_iou
 from .ops.knn import NNIndex
+from .ops.so3 import yaw_rotation
 from .preprocess.pipeline import PreparedPair, preprocess
 from .types import ScanPair
 
@@ -58,8 +59,6 @@ def _ground_height(pair: ScanPair, prepared: PreparedPair) -> float:
 def off_plane_part(delta: np.ndarray) -> np.ndarray:
     """The part of a near-identity rigid transform ``delta (4,4)`` that is not a planar motion:
     its rotation with the yaw taken out (roll and pitch) and its z translation, ``(4,4)``."""
-    from .ops.so3 import yaw_rotation
-
     out = np.eye(4)
     yaw = float(np.arctan2(delta[1, 0], delta[0, 0]))
     out[:3, :3] = yaw_rotation(-yaw) @ delta[:3, :3]
@@ -189,15 +188,15 @@ def estimate(
     ego_yaw = float(np.arctan2(res.ego_T[1, 0], res.ego_T[0, 0]))
     headings = np.where(speed >= cfg.keep.min_observed_motion,
                         np.arctan2(observed[:, 1], observed[:, 0]) - ego_yaw, np.nan)
+    box_T = box_transforms(res.ego_T, res.boxes, motion)
     grown = complete_boxes(nonground, res.boxes, kept, eps=cfg.keep.complete_eps, headings=headings,
                            min_share=cfg.keep.complete_share, max_size=cfg.keep.max_size,
-                           reach=cfg.keep.complete_reach, box_T=box_transforms(res.ego_T, res.boxes, motion),
+                           reach=cfg.keep.complete_reach, box_T=box_T,
                            ego_T=res.ego_T, cost=cost if cfg.keep.complete_by_motion else None)
     if kept.any():
         _, retight, _ = select_boxes(nonground, grown, res.motion_prob, cfg.keep, observed=observed,
                                      structure=structure)
         tight[kept] = retight[kept]
-    box_T = box_transforms(res.ego_T, res.boxes, motion)
     point_box = assign_points(pair.pc1, finite, ground1, tight, kept, margin=cfg.keep.assign_margin,
                               ground_reach=cfg.keep.ground_reach)
     timings["boxes_to_flow"] = time.perf_counter() - t
