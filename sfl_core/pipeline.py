@@ -192,13 +192,15 @@ def estimate(
     grown = complete_boxes(nonground, res.boxes, kept, eps=cfg.keep.complete_eps, headings=headings,
                            min_share=cfg.keep.complete_share, max_size=cfg.keep.max_size,
                            reach=cfg.keep.complete_reach, box_T=box_T,
-                           ego_T=res.ego_T, cost=cost if cfg.keep.complete_by_motion else None)
+                           ego_T=res.ego_T, cost=cost if cfg.keep.complete_by_motion else None,
+                           extend_length=cfg.keep.complete_length,
+                           sensor_xy=tuple(cfg.preprocess.sensor_origin[:2]))
     if kept.any():
         _, retight, _ = select_boxes(nonground, grown, res.motion_prob, cfg.keep, observed=observed,
                                      structure=structure)
         tight[kept] = retight[kept]
     point_box = assign_points(pair.pc1, finite, ground1, tight, kept, margin=cfg.keep.assign_margin,
-                              ground_reach=cfg.keep.ground_reach)
+                              ground_reach=cfg.keep.ground_reach, box_T=box_T, cost=cost)
     timings["boxes_to_flow"] = time.perf_counter() - t
 
     t = time.perf_counter()

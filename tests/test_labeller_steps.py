@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from sfl_core.labeller.distance import plane_residual
-from sfl_core.labeller.flow import complete_boxes, ground_rises, vertical_offsets
+from sfl_core.labeller.flow import _faces_across, assign_points, complete_boxes, ground_rises, vertical_offsets
 from sfl_core.ops import NNIndex, make_transform, so3_exp, yaw_rotation
 from sfl_core.pipeline import off_plane_part
 from sfl_core.preprocess import estimate_normals
@@ -76,6 +76,94 @@ def test_completion_joins_the_far_half_that_moves_with_the_box_but_not_a_static_
     # A box that is not kept is left alone.
     np.testing.assert_array_equal(complete_boxes(src, box, np.array([False]), eps=0.3, min_share=0.3,
                                                  max_size=(12, 3.5, 4.5)), box)
+
+
+def end_on_car(x0: float, shift: float = 0.0, length: float = 4.6) -> np.ndarray:
+    """A car seen from behind by a lidar at the origin, as the lidar samples it: a dense rear face
+    at ``x0 + shift``, and on its side and roof only scan columns and rings at fixed positions
+    (x = 10.6, 11.3, ...; the same positions whatever the car's shift, as far as it covers them)."""
+    zz, yy = np.meshgrid(np.linspace(-1.5, -0.2, 14), np.linspace(-0.9, 0.9, 19))
+    rear = np.c_[np.full(zz.size, x0 + shift), yy.ravel(), zz.ravel()]
+    cols = [x for x in np.arange(10.6, 16.0, 0.7) if x0 + shift < x <= x0 + shift + length]
+    side = np.vstack([np.c_[np.full(14, x), np.full(14, -0.9), np.linspace(-1.5, -0.2, 14)] for x in cols])
+    rings = [x for x in (11.9, 13.9) if x0 + shift < x <= x0 + shift + length]
+    roof = np.vstack([np.c_[np.full(19, x), np.linspace(-0.9, 0.9, 19), np.full(19, -0.2)] for x in rings])
+    return np.vstack([rear, side, roof])
+
+
+def _scene(with_wall: bool):
+    src = end_on_car(10.0)
+    tgt = end_on_car(10.0, shift=1.0)  # the car moved 1 m along +x
+    if with_wall:  # a static board across the lane, 2.5 m beyond the rear face
+        zz, yy = np.meshgrid(np.linspace(-1.5, -0.2, 14), np.linspace(-0.8, 0.8, 17))
+        wall = np.c_[np.full(zz.size, 12.5), yy.ravel(), zz.ravel()]
+        src, tgt = np.vstack([src, wall]), np.vstack([tgt, wall])
+    index = NNIndex(tgt)
+    nrm = estimate_normals(tgt.astype(np.float32), knn=10)
+
+    def cost(p):
+        return plane_residual(p, index, nrm, mix=0.01, tau=0.5)
+
+    box = np.array([[10.05, 0.0, -0.85, 0.3, 1.9, 1.4, 0.0]])  # what the motion showed: the rear face
+    return src, box, cost
+
+
+@pytest.mark.parametrize("with_wall", [False, True])
+def test_completion_takes_the_sides_beyond_the_far_end_unless_a_face_there_contradicts_the_motion(with_wall):
+    src, box, cost = _scene(with_wall)
+    kw = dict(eps=0.3, min_share=0.3, max_size=(12, 3.5, 4.5), reach=4.5, box_T=make_transform(np.eye(3), [1.0, 0, 0])[None],
+              ego_T=np.eye(4), cost=cost)
+    kept = np.array([True])
+    # Beyond the first column (which the moved rear face uncovers), the side columns and roof
+    # rings fit the target as well or better unmoved, so neither the pieces nor the motion test
+    # claim them.
+    plain = complete_boxes(src, box, kept, **kw)
+    assert plain[0, 3] < 0.8
+    grown = complete_boxes(src, box, kept, headings=np.array([0.0]), extend_length=5.0, **kw)
+    if with_wall:
+        np.testing.assert_allclose(grown, plain)  # the board does not move with the car: nothing joins
+    else:
+        lo, hi = grown[0, 0] - grown[0, 3] / 2, grown[0, 0] + grown[0, 3] / 2
+        assert lo == pytest.approx(10.0, abs=0.01) and hi == pytest.approx(14.1, abs=0.01)  # the last column
+        assert grown[0, 4] == pytest.approx(1.8, abs=0.01)
+    # Without a heading (a static box) or with extension off, nothing is extended.
+    np.testing.assert_allclose(complete_boxes(src, box, kept, extend_length=5.0, **kw), plain)
+    np.testing.assert_allclose(complete_boxes(src, box, kept, headings=np.array([0.0]), **kw), plain)
+
+
+def test_faces_across_finds_planar_faces_along_a_direction_not_scan_lines():
+    src, _, _ = _scene(with_wall=True)
+    rows = np.arange(len(src))
+    faces = _faces_across(src, rows, np.array([1.0, 0.0, 0.0]))
+    across = np.isclose(src[:, 0], 10.0) | np.isclose(src[:, 0], 12.5)
+    assert faces[across].mean() > 0.95  # the rear face and the board
+    away = (np.abs(src[:, 0] - 10.0) > 0.5) & (np.abs(src[:, 0] - 12.5) > 0.5)
+    # Columns and rings have no defined normal (except where a ring meets a column, which spans
+    # a plane across).
+    assert away.sum() > 50 and faces[away].mean() < 0.15
+    assert _faces_across(src, rows, np.array([0.0, 1.0, 0.0])).mean() < 0.1  # nothing faces sideways
+
+
+def test_overlapping_kept_boxes_share_rows_by_fit_not_by_nearest_centre():
+    # Two vehicles' boxes overlap at x in [11.5, 12]; B's rear face at x = 11.7 is nearer A's
+    # centre, but it moved with B.
+    zz, yy = np.meshgrid(np.linspace(-1.5, -0.2, 10), np.linspace(-0.9, 0.9, 10))
+    face = lambda x: np.c_[np.full(zz.size, x), yy.ravel(), zz.ravel()]  # noqa: E731
+    src = np.vstack([face(10.0), face(11.7)])  # A's face, B's face
+    tgt = np.vstack([face(11.0), face(10.7)])  # A moved +1 m, B moved -1 m
+    index = NNIndex(tgt)
+    nrm = estimate_normals(tgt.astype(np.float32), knn=10)
+
+    def cost(p):
+        return plane_residual(p, index, nrm, mix=0.01, tau=0.5)
+
+    boxes = np.array([[10.0, 0, -0.85, 4.0, 2.0, 1.4, 0.0], [13.5, 0, -0.85, 4.0, 2.0, 1.4, 0.0]])
+    box_T = np.stack([make_transform(np.eye(3), [1.0, 0, 0]), make_transform(np.eye(3), [-1.0, 0, 0])])
+    valid, ground, kept = np.ones(len(src), bool), np.zeros(len(src), bool), np.array([True, True])
+    nearest = assign_points(src, valid, ground, boxes, kept, margin=0.0)
+    assert (nearest == 0).all()  # by centre distance B's face goes to A
+    by_fit = assign_points(src, valid, ground, boxes, kept, margin=0.0, box_T=box_T, cost=cost)
+    assert (by_fit[:100] == 0).all() and (by_fit[100:] == 1).all()
 
 
 def test_vertical_offsets_fit_a_rise_seen_by_up_facing_surfaces_only():

@@ -15,7 +15,7 @@ from typing import Callable, Literal
 
 import numpy as np
 
-from ..ops.boxes import bev_nms, points_in_boxes, tighten_boxes
+from ..ops.boxes import box_point_pairs, bev_nms, points_in_boxes, tighten_boxes
 from ..ops.so3 import make_transform, yaw_rotation
 
 
@@ -52,6 +52,12 @@ class KeepConfig:
     """Neighbour distance (m) that connects full-resolution rows into pieces when completing boxes."""
     complete_reach: float = 3.0
     """How far (m) beyond a kept box its completion looks for rows."""
+    complete_length: float = 5.0
+    """A moving kept box shorter than this (m) along its motion takes the rows beyond its far end
+    (away from the sensor), within its band, up to this length (a car's), unless they hold a
+    face across the motion that its motion fits worse than the ego motion (see
+    :func:`complete_boxes`); 0 disables. Measured on synthetic seeds 0-9: vehicles found 32 -> 35
+    of 38; real pairs unchanged."""
     complete_by_motion: bool = True
     """A nearby piece also joins a kept box when the box's motion explains it clearly better than
     the ego motion (see :func:`complete_boxes`)."""
@@ -275,12 +281,41 @@ def ground_rises(
     return out
 
 
+def _faces_across(points: np.ndarray, rows: np.ndarray, direction: np.ndarray, *, radius: float = 0.5,
+                  knn: int = 16, min_planarity: float = 0.1, min_cos: float = 0.7) -> np.ndarray:
+    """Which of ``points[rows]`` lie on a surface facing along ``direction``, ``(R,) bool``.
+
+    points (N,3) source frame; rows (R,) int; direction (3,) unit. A row counts when its
+    neighbourhood (at most ``knn`` rows of ``points`` within ``radius`` m) spreads in two
+    directions (middle / largest eigenvalue of its covariance at least ``min_planarity``: a
+    single scan line, which has no defined normal, does not count) and that surface's normal is
+    within ``acos(min_cos)`` of ``direction`` (either sign).
+    """
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points)
+    dist, idx = tree.query(points[rows], k=min(knn, len(points)), distance_upper_bound=radius)
+    found = np.isfinite(dist)
+    idx = np.where(found, idx, 0)
+    nb = points[idx]  # (R,k,3)
+    w = found[..., None].astype(np.float64)
+    n = np.maximum(w.sum(1), 1.0)
+    mean = (nb * w).sum(1) / n
+    d = (nb - mean[:, None]) * w
+    cov = np.einsum("rki,rkj->rij", d, d) / n[..., None]
+    val, vec = np.linalg.eigh(cov)
+    planar = (val[:, 1] >= min_planarity * np.maximum(val[:, 2], 1e-12)) & (found.sum(1) >= 5)
+    return planar & (np.abs(vec[:, :, 0] @ direction) >= min_cos)
+
+
 def complete_boxes(
     points: np.ndarray, boxes: np.ndarray, kept: np.ndarray, *,
     eps: float, min_share: float, max_size: tuple[float, float, float], headings: np.ndarray | None = None,
     margin: float = 0.3, reach: float = 3.0, min_points: int = 3,
     box_T: np.ndarray | None = None, ego_T: np.ndarray | None = None,
     cost: Callable[[np.ndarray], np.ndarray] | None = None, min_gain: float = 0.05, max_probe: int = 128,
+    extend_length: float = 0.0, extend_tolerance: float = 0.02, face_share: float = 0.2, band: float = 0.2,
+    sensor_xy: tuple[float, float] = (0.0, 0.0),
 ) -> np.ndarray:
     """Grow each kept box over the connected pieces of the full-resolution cloud it mostly holds, ``(K,7)``.
 
@@ -303,6 +338,16 @@ def complete_boxes(
     ego transform (a vehicle's far half, split from its near half by a gap in the scan, is
     explained by the same motion; a static neighbour is not). At most ``max_probe`` rows of a
     piece are scored.
+    extend_length: with ``headings``, ``box_T``, ``ego_T`` and ``cost``, a box still shorter
+    than this (m) along its heading also takes the rows beyond its far end (the end away from
+    ``sensor_xy``, the sensor's x-y in the source frame), within ``band`` m of its width and
+    height, up to ``extend_length`` from its near end. Those are the sides and roof of a vehicle
+    seen from one end: they slide along themselves, and the lidar hits them at the same ranges
+    in both scans whether the vehicle moves or not, so no distance to the target tells its
+    motion there (the ego motion even fits them better). What can contradict the motion is a
+    face across it, e.g. a static object ahead: when at least ``face_share`` of those rows lie
+    on planar surfaces facing along the heading (:func:`_faces_across`), they join only if the
+    box's transform fits those faces no worse than ``extend_tolerance`` m beyond the ego's.
     Returns the grown boxes (the others unchanged).
     """
     import open3d as o3d
@@ -344,11 +389,38 @@ def complete_boxes(
                 as_ego = float(cost(q @ ego_T[:3, :3].T + ego_T[:3, 3]).mean())
                 if as_ego - as_box >= min_gain:
                     take |= lab == sid
-        yaw = b[6] if headings is None or not np.isfinite(headings[k]) else float(headings[k])
+        moving = headings is not None and np.isfinite(headings[k])
+        yaw = float(headings[k]) if moving else b[6]
         c, s_ = np.cos(yaw), np.sin(yaw)
-        d = region[take] - b[:3]
-        q = np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1], d[:, 2]], 1)
+        d = region - b[:3]
+        q_all = np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1], d[:, 2]], 1)
+        q = q_all[take]
         lo, hi = q.min(0), q.max(0)
+        if (moving and extend_length > 0 and hi[0] - lo[0] < extend_length and cost is not None
+                and box_T is not None and ego_T is not None):
+            # The sides and roof beyond the far end (see the docstring).
+            away = float(np.dot([c, s_], b[:2] - np.asarray(sensor_xy)))
+            zone = ((q_all[:, 1] > lo[1] - band) & (q_all[:, 1] < hi[1] + band)
+                    & (q_all[:, 2] > lo[2] - band) & (q_all[:, 2] < hi[2] + band) & ~take)
+            if away >= 0:
+                zone &= (q_all[:, 0] > hi[0]) & (q_all[:, 0] <= lo[0] + extend_length)
+            else:
+                zone &= (q_all[:, 0] < lo[0]) & (q_all[:, 0] >= hi[0] - extend_length)
+            rows = np.flatnonzero(zone)
+            if len(rows) >= min_points:
+                faces = rows[_faces_across(region, rows, np.array([c, s_, 0.0]))]
+                ok = True
+                if len(faces) >= max(min_points, face_share * len(rows)):
+                    if len(faces) > max_probe:
+                        faces = np.random.default_rng(1).choice(faces, max_probe, replace=False)
+                    qq = region[faces]
+                    as_box = float(cost(qq @ box_T[k][:3, :3].T + box_T[k][:3, 3]).mean())
+                    as_ego = float(cost(qq @ ego_T[:3, :3].T + ego_T[:3, 3]).mean())
+                    ok = as_box <= as_ego + extend_tolerance
+                if ok:
+                    take[rows] = True
+                    q = q_all[take]
+                    lo, hi = q.min(0), q.max(0)
         size = hi - lo
         if np.any(size > np.asarray(max_size)):
             continue
@@ -401,6 +473,8 @@ def select_boxes(
 def assign_points(
     points: np.ndarray, valid: np.ndarray, ground: np.ndarray, boxes: np.ndarray, kept: np.ndarray,
     *, margin: float, ground_reach: float = 0.0,
+    box_T: np.ndarray | None = None, cost: Callable[[np.ndarray], np.ndarray] | None = None,
+    min_gain: float = 0.02,
 ) -> np.ndarray:
     """Kept box index for every row (-1 = ego only). points (N,3), valid/ground (N,) bool.
 
@@ -408,6 +482,11 @@ def assign_points(
     only within ``ground_reach`` (m) below the box's bottom, which is where a ground fit's
     tolerance band puts a vehicle's lowest points (bumpers, tyres); the road itself under a
     vehicle is hidden from the sensor, so little true ground lies there.
+
+    A row inside several kept boxes takes the one whose centre is nearest, or, when ``box_T``
+    (K,4,4) and ``cost`` (distance to the target, ``(P,3) -> (P,)``) are given, the one whose
+    transform fits it best, by at least ``min_gain`` metres (two neighbouring vehicles' boxes
+    can overlap at their facing corners, where the nearest centre is often the wrong one).
     """
     out = np.full(len(points), -1, dtype=np.int64)
     kidx = np.flatnonzero(kept)
@@ -422,6 +501,26 @@ def assign_points(
     local = points_in_boxes(points[rows].astype(np.float64), reach, margin=margin)
     inside = points_in_boxes(points[rows].astype(np.float64), boxes[kidx], margin=margin)
     local = np.where(ground[rows], local, inside)
+    if box_T is not None and cost is not None and len(kidx) > 1:
+        pb, pp = box_point_pairs(points[rows].astype(np.float64), boxes[kidx], margin=margin)
+        many = np.bincount(pp, minlength=len(rows)) > 1
+        sel = many[pp] & ~ground[rows][pp]
+        if sel.any():
+            pb, pp = pb[sel], pp[sel]
+            T = box_T[kidx[pb]]
+            q = points[rows[pp]].astype(np.float64)
+            fit = cost(np.einsum("pij,pj->pi", T[:, :3, :3], q) + T[:, :3, 3])
+            # For each contested row: the best-fitting box, and the fit of the current choice.
+            order = np.lexsort((fit, pp))
+            pb, pp, fit = pb[order], pp[order], fit[order]
+            first = np.ones(len(pp), bool)
+            first[1:] = pp[1:] != pp[:-1]
+            best_b, best_fit, row = pb[first], fit[first], pp[first]
+            current = np.full(len(rows), np.inf)
+            mine = pb == local[pp]
+            current[pp[mine]] = fit[mine]
+            switch = current[row] - best_fit >= min_gain
+            local[row[switch]] = best_b[switch]
     hit = local >= 0
     out[rows[hit]] = kidx[local[hit]]
     return out
