@@ -211,3 +211,94 @@ def test_ground_rises_follow_the_road_gradient():
     assert ground_rises(boxes, box_T, ego, np.array([True, False]), ground)[1] == 0.0
     # No road around a box: no rise.
     assert ground_rises(boxes, box_T, ego, np.array([True, True]), ground[:10]).tolist() == [0.0, 0.0]
+
+
+def naive_hidden(pts, normals, source_cos, sensor, lo, hi, min_cos, drop):
+    """Row-by-row reading of ``hidden_from_sensor`` (the oracle)."""
+    out = []
+    B = len(lo)
+    for p, n, was in zip(pts, normals, source_cos):
+        ray = np.asarray(sensor) - p
+        cos = float(n @ ray / np.linalg.norm(ray))
+        el = np.degrees(np.arcsin((p[2] - sensor[2]) / np.linalg.norm(ray)))
+        az = np.degrees(np.arctan2(p[1] - sensor[1], p[0] - sensor[0]))
+        sector = int(np.floor((az + 180.0) / 360.0 * B)) % B
+        out.append((cos < min_cos and cos < was - drop) or el < np.degrees(lo[sector]) or el > np.degrees(hi))
+    return np.array(out)
+
+
+def test_hidden_points_numpy_and_torch_agree_with_a_naive_reading():
+    import torch
+
+    from sfl_core.labeller.distance import hidden_from_sensor
+    from sfl_core.labeller.optimize import OptimizeConfig, _hidden
+
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-20, 20, (4000, 3)) * [1, 1, 0.1]
+    normals = rng.normal(size=(4000, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    was = rng.uniform(-0.2, 1.0, 4000)
+    sensor = np.array([1.35, 0.0, 1.58])
+    lo = np.radians(rng.uniform(-30, -10, 36))
+    hi = np.radians(5.0)
+    want = naive_hidden(pts, normals, was, sensor, lo, hi, 0.05, 0.0)
+    assert 0.2 < want.mean() < 0.8
+    got = hidden_from_sensor(pts, normals, sensor=sensor, fov=(lo, hi), min_cos=0.05, source_cos=was)
+    np.testing.assert_array_equal(got, want)
+    f32 = torch.float32
+    got_t = _hidden(torch.as_tensor(pts, dtype=f32), torch.as_tensor(normals, dtype=f32),
+                    torch.as_tensor(sensor, dtype=f32), (torch.as_tensor(lo, dtype=f32), hi),
+                    OptimizeConfig(hidden_drop=0.0, hidden_cos=0.05), torch.as_tensor(was, dtype=f32)).numpy()
+    assert (got_t != want).mean() < 0.002  # float32 rounding at the thresholds
+
+
+def test_a_face_turned_away_or_moved_below_the_field_of_view_is_hidden_a_grazing_one_is_not():
+    from sfl_core.labeller.distance import facing_cosine, hidden_from_sensor
+
+    sensor = np.zeros(3)
+    fov = (np.full(8, np.radians(-25.0)), np.radians(3.0))
+    # The rear face of a car 2 m ahead and 3 m to the left, facing the sensor ...
+    rear = np.array([[2.0, 3.0, -0.5]])
+    n = np.array([[-1.0, 0.0, 0.0]])
+    was = facing_cosine(rear, n, sensor)
+    assert was[0] > 0.5
+    kw = dict(sensor=sensor, fov=fov, min_cos=0.05, source_cos=was)
+    assert not hidden_from_sensor(rear, n, **kw)[0]
+    # ... after overtaking it by 3 m the sensor sees that face from behind: hidden.
+    assert hidden_from_sensor(rear - [3.0, 0, 0], n, **kw)[0]
+    # A point moved below the lowest elevation seen in its direction is hidden (-30 deg < -25).
+    low = np.array([[2.0, 0.0, -2.0 * np.tan(np.radians(30.0))]])
+    up = np.array([[-1.0, 0.0, 0.0]])
+    assert hidden_from_sensor(low, up, sensor=sensor, fov=fov, min_cos=0.05, source_cos=np.array([1.0]))[0]
+    assert not hidden_from_sensor(low, up, sensor=sensor, fov=None, min_cos=0.05, source_cos=np.array([1.0]))[0]
+    # A roof seen at a grazing angle in the source stays visible when the motion does not turn
+    # it further away (here: towards the sensor), or by less than ``drop``.
+    roof = np.array([[20.0, 0.0, -0.2]])
+    flat = np.array([[0.0, 0.0, 1.0]])
+    was = facing_cosine(roof, flat, sensor)
+    assert 0 < was[0] < 0.05
+    closer, farther = roof - [0.5, 0, 0], roof + [0.5, 0, 0]
+    assert not hidden_from_sensor(closer, flat, sensor=sensor, fov=fov, min_cos=0.05, source_cos=was)[0]
+    assert hidden_from_sensor(closer, flat, sensor=sensor, fov=fov, min_cos=0.05)[0]
+    assert hidden_from_sensor(farther, flat, sensor=sensor, fov=fov, min_cos=0.05, source_cos=was)[0]
+    assert not hidden_from_sensor(farther, flat, sensor=sensor, fov=fov, min_cos=0.05, source_cos=was, drop=0.01)[0]
+
+
+def test_vertical_fov_is_the_lowest_elevation_per_sector():
+    from sfl_core.pipeline import _vertical_fov
+
+    rng = np.random.default_rng(4)
+    az = rng.uniform(-np.pi, np.pi, 20000)
+    el = np.radians(rng.uniform(-25.0, 2.0, 20000))
+    # Behind the sensor (|azimuth| > 150 deg) the ego's own body hides everything below -15 deg.
+    rear = np.abs(az) > np.radians(150)
+    el[rear] = np.radians(rng.uniform(-15.0, 2.0, rear.sum()))
+    r = rng.uniform(5, 40, 20000)
+    pts = np.c_[r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)] + [1.0, 0.0, 1.5]
+    lo, hi = _vertical_fov(pts, (1.0, 0.0, 1.5), bins=36, margin_deg=0.0)
+    assert lo.shape == (36,)
+    centres = np.radians(-180 + 10 * np.arange(36) + 5)
+    np.testing.assert_allclose(np.degrees(lo[np.abs(centres) > np.radians(160)]), -15.0, atol=0.3)
+    np.testing.assert_allclose(np.degrees(lo[np.abs(centres) < np.radians(140)]), -25.0, atol=0.3)
+    assert np.degrees(hi) == pytest.approx(2.0, abs=0.05)
+    assert _vertical_fov(pts[:50], (0, 0, 0)) is None

@@ -32,3 +32,37 @@ def plane_residual(
     beyond = np.maximum(np.sqrt(np.maximum(full - along * along, 0.0)) - slack, 0.0)
     out[found] = np.minimum(np.sqrt(along * along + beyond * beyond + mix * full), tau)
     return out
+
+
+def hidden_from_sensor(
+    pts: np.ndarray, normals: np.ndarray, *, sensor, fov, min_cos: float,
+    source_cos: np.ndarray | None = None, drop: float = 0.0,
+) -> np.ndarray:
+    """Which moved points the target's sensor cannot see, ``(P,) bool``.
+
+    pts, normals: (P,3) moved points and their moved unit normals, target frame. A point is
+    hidden when its normal faces away from ``sensor`` (3,) or meets it edge-on (cosine with the
+    direction to the sensor below ``min_cos``), or when its elevation seen from the sensor lies
+    outside ``fov`` = (lowest, highest) in radians, the lowest either one value or one per
+    azimuth sector ``(B,)`` of ``360 / B`` degrees starting at -180 (None: no limit).
+    source_cos: optional (P,) the same cosine in the source scan (the points before moving, the
+    sensor there); a point then counts as turned away only when the motion lowered its cosine
+    by more than ``drop`` (noisy normals on surfaces seen at grazing angles in the source stay).
+    """
+    ray = np.asarray(sensor, dtype=np.float64) - pts
+    cos = facing_cosine(pts, normals, sensor)
+    out = cos < min_cos
+    if source_cos is not None:
+        out &= cos < source_cos - drop
+    if fov is not None:
+        lo, hi = np.asarray(fov[0], dtype=np.float64).reshape(-1), float(fov[1])
+        el = np.arctan2(-ray[:, 2], np.hypot(ray[:, 0], ray[:, 1]))
+        az = np.floor((np.arctan2(-ray[:, 1], -ray[:, 0]) + np.pi) / (2 * np.pi) * len(lo)).astype(np.int64) % len(lo)
+        out |= (el < lo[az]) | (el > hi)
+    return out
+
+
+def facing_cosine(pts: np.ndarray, normals: np.ndarray, sensor) -> np.ndarray:
+    """Cosine between each unit normal (P,3) and the direction from its point (P,3) to ``sensor`` (3,)."""
+    ray = np.asarray(sensor, dtype=np.float64) - pts
+    return (normals * ray).sum(1) / np.sqrt((ray * ray).sum(1) + 1e-9)

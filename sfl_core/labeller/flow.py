@@ -17,6 +17,7 @@ import numpy as np
 
 from ..ops.boxes import box_point_pairs, bev_nms, points_in_boxes, tighten_boxes
 from ..ops.so3 import make_transform, yaw_rotation
+from .distance import facing_cosine
 
 
 VERTICAL_MODES = ("ground", "surfaces", "none")
@@ -75,6 +76,18 @@ class KeepConfig:
     observe_min_rows: int = 10
     """The mean-rise criterion needs at least this many sampled points in the box (measured: 10
     drops two false movers of 6 and 8 sampled points on the AV2 pair, no change elsewhere)."""
+    observe_hidden: bool = True
+    """The observability test charges the points a box's motion hides from the target's sensor
+    as the optimiser does (``OptimizeConfig.hidden_cost``)."""
+    observe_margin: float = 0.3
+    """The observability test scores the sampled points inside each box grown by this (m).
+    Measured: 0 loses two of the cars passing beside the ego on synthetic seeds 0-9, whose boxes
+    end 0.1-0.2 m off the side that holds the evidence."""
+    observe_slack: float | None = 0.1
+    """Tangential slack (m) of the distance in the observability test; None = the optimiser's
+    (0.2). Shifting a car seen side-on along itself moves only its ends off the target, by the
+    step; a smaller slack lets more of that show (measured with a 0.3 m step: 0.2 puts the rise of
+    one such car 1 % above the threshold, 0.1 well above; 0 makes false movers on the AV2 pair)."""
     min_observed_motion: float = 0.1
     """A kept box must move at least this far (m, x-y, relative to the ego motion) along its
     observable directions; boxes whose motion lies only along unobservable directions stay static."""
@@ -112,6 +125,10 @@ def observed_motion(
     min_mean_rise: float = np.inf,
     max_points: int = 256,
     min_rows: int = 1,
+    hidden: Callable[..., np.ndarray] | None = None,
+    hidden_cost: float = 0.25,
+    sensor: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    margin: float = 0.0,
 ) -> np.ndarray:
     """Each box's x-y motion restricted to the directions the scans can observe, ``(K,2)``.
 
@@ -128,10 +145,18 @@ def observed_motion(
 
     points, normals: (n,3) sampled source points and their unit normals. boxes: (K,7) source frame. box_T: (K,4,4) composed
     transforms; ego_T: (4,4). cost: maps moved points (P,3) (target frame) to distances (P,).
+    hidden: optional ``(moved points (P,3), moved normals (P,3), source_cos=(P,)) -> (P,) bool``,
+    the points the target's sensor cannot see
+    (:func:`~sfl_core.labeller.distance.hidden_from_sensor`; ``source_cos`` is their
+    :func:`~sfl_core.labeller.distance.facing_cosine` towards ``sensor`` in the source); those
+    cost the smaller of ``hidden_cost`` and their cost under the ego motion, as in the optimiser.
+    margin: a box's points are those inside it grown by this (m): the optimiser's boxes shrink
+    towards the points that show motion and can end a few centimetres off a face that holds
+    the rest.
     """
     K = len(boxes)
     out = np.zeros((K, 2))
-    pb = points_in_boxes(points.astype(np.float64), boxes)
+    pb = points_in_boxes(points.astype(np.float64), boxes, margin=margin)
     rng = np.random.default_rng(0)
     for k in np.unique(pb[pb >= 0]):
         rows = np.flatnonzero(pb == k)
@@ -143,8 +168,20 @@ def observed_motion(
         # Sums over a subsample stand for the whole box: scale them back up.
         scale = n_rows / len(rows)
         T = box_T[k]
-        moved = points[rows].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
-        base = float(cost(moved).sum())
+        src = points[rows].astype(np.float64)
+        moved = src @ T[:3, :3].T + T[:3, 3]
+        if hidden is None:
+            def seen(m):
+                return float(cost(m).sum())
+        else:
+            unseen = np.minimum(cost(src @ ego_T[:3, :3].T + ego_T[:3, 3]), hidden_cost)
+            moved_normals = normals[rows].astype(np.float64) @ T[:3, :3].T
+
+            was = facing_cosine(src, normals[rows].astype(np.float64), sensor)
+
+            def seen(m):
+                return float(np.where(hidden(m, moved_normals, source_cos=was), unseen, cost(m)).sum())
+        base = seen(moved)
         # Relative motion of the box centre in the target frame.
         c = boxes[k, :3]
         rel = (T[:3, :3] @ c + T[:3, 3]) - (ego_T[:3, :3] @ c + ego_T[:3, 3])
@@ -153,7 +190,7 @@ def observed_motion(
         for u in axes.T:
             comp = float(u @ rel[:2])
             shift = np.array([u[0], u[1], 0.0]) * step
-            rise = min(float(cost(moved + shift).sum()), float(cost(moved - shift).sum())) - base
+            rise = min(seen(moved + shift), seen(moved - shift)) - base
             if rise * scale >= min_rise or (len(rows) >= min_rows and rise >= min_mean_rise * len(rows)):
                 out[k] += u * comp
     return out

@@ -34,6 +34,14 @@ follows its motion), yaw (small per-box rotations), mass (moving boxes want poin
 target-to-warped half of a two-sided Chamfer distance): each target point's NN distance to the
 source warped by its currently most likely motion.
 
+Points a box's motion hides from the target's sensor (``hidden_cost``): a surface the motion
+turns away from the sensor, or edge-on to it, or moves below the lowest elevation the target's
+lidar saw in that direction (the field of view's edge, the ego vehicle's own shadow), cannot be
+in the target however right the motion is. A car overtaken by the ego shows its rear face in the
+source and only its side in the target; charged the full distance, those rows argue for zero
+motion. They cost ``min(d_bg, hidden_cost)`` instead (the motion explains their absence, but a
+point the ego motion fits well gains nothing from being hidden) and do not pull the motion.
+
 Correspondences are indices found without gradient and refreshed every ``nn_every`` iterations;
 distances to them are recomputed in torch with gradient (ICP-like alternation inside Adam).
 
@@ -102,6 +110,20 @@ class OptimizeConfig:
     by a far-away neighbour's tangent plane."""
     eps_motion: float = 0.03
     """epsilon (m): cost per point of declaring it moving (lidar 0.03, nuScenes 0.04)."""
+    hidden_cost: float | None = 0.25
+    """A box's point that its motion hides from the target's sensor (turned away from it, seen
+    edge-on, or moved out of its vertical field of view) costs the smaller of this (m) and what
+    the ego motion charges it, and does not pull the box's motion; None switches this off. A
+    car passing beside the ego shows its rear face in the source and not in the target: the
+    motion explains that absence, the ego motion does not (it pays the full distance there), but
+    a point the ego motion explains well gains nothing by being hidden."""
+    hidden_cos: float = 0.05
+    """A moved point is turned away when its normal's cosine with the direction to the sensor is
+    below this (a face seen edge-on returns nothing either) ..."""
+    hidden_drop: float = 0.0
+    """... and the motion lowered that cosine by more than this: a surface seen at a grazing
+    angle in the source (noisy normals, cosines near 0) is not hidden by a motion that keeps it
+    there. Measured: without this test the AV2 pair loses its mover; 0.1 loses it too."""
     w_heading: float = 1.0
     """Heading term: a moving box's heading follows its x-y motion."""
     w_yaw: float = 0.01
@@ -167,6 +189,34 @@ def _robust(sq: "torch.Tensor", tau: float) -> "torch.Tensor":
     return torch.clamp(torch.sqrt(sq + 1e-6), max=tau)
 
 
+def _hidden(pts, normals, sensor, fov, config, was):
+    """Which moved points (..., 3) the target's sensor cannot see, (...) bool: their normals face
+    away from it or edge-on (cosine below ``config.hidden_cos``), or they lie outside its
+    vertical field of view ``fov`` = (lowest per azimuth sector (B,) tensor, highest) elevation
+    in radians, when given; ``was`` (...) is each point's cosine in the source, which the motion
+    must lower by ``config.hidden_drop`` (see ``distance.hidden_from_sensor``)."""
+    import torch
+
+    ray = sensor - pts
+    cos = _facing(pts, normals, sensor)
+    out = (cos < config.hidden_cos) & (cos < was - config.hidden_drop)
+    if fov is not None:
+        lo, hi = fov
+        el = torch.atan2(-ray[..., 2], torch.sqrt(ray[..., 0] ** 2 + ray[..., 1] ** 2 + 1e-9))
+        B = len(lo)
+        az = torch.floor((torch.atan2(-ray[..., 1], -ray[..., 0]) + np.pi) / (2 * np.pi) * B).long() % B
+        out = out | (el < lo[az]) | (el > hi)
+    return out
+
+
+def _facing(pts, normals, sensor):
+    """Cosine between each normal (..., 3) and the direction from its point to ``sensor`` (3,)."""
+    import torch
+
+    ray = sensor - pts
+    return (normals * ray).sum(-1) / torch.sqrt((ray * ray).sum(-1) + 1e-9)
+
+
 def _pair_sq(a, b, na, nb, wn2, mix, slack):
     """Squared distance between matched rows (..., 3).
 
@@ -229,6 +279,8 @@ def optimize_motion(
     index: NNIndex | None = None,
     on_step: Callable[[dict[str, Any]], None] | None = None,
     step_every: int = 10,
+    sensor: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    fov: tuple[np.ndarray, float] | None = None,
 ) -> OptimizeResult:
     """Optimise everything for one pair.
 
@@ -238,7 +290,10 @@ def optimize_motion(
     source frame. init_motion: (K,3) initial [yaw, tx, ty] per box (default zeros). init_logit:
     (K,) initial motion logits (default ``config.initial_logit``). index: KD-tree over ``tgt``.
     on_step: called every ``step_every`` iterations with a dict (iteration, loss, ego_T, boxes,
-    motion_prob, warped); not called (and nothing extra computed) when None.
+    motion_prob, motion, warped); not called (and nothing extra computed) when None.
+    sensor: (3,) the lidar's position in the source frame (and, the same offset, in the target's).
+    fov: what the target's lidar covered (``pipeline._vertical_fov``): (lowest elevation per
+    azimuth sector (B,), highest) in radians, for ``config.hidden_cost``; None = no limit.
     """
     import torch
 
@@ -257,6 +312,9 @@ def optimize_motion(
     R0 = torch.as_tensor(ego_T0[:3, :3], dtype=f32)
     t0 = torch.as_tensor(ego_T0[:3, 3], dtype=f32)
     A = torch.as_tensor(anchors, dtype=f32).reshape(K, 7)
+    O = torch.as_tensor(np.asarray(sensor, dtype=np.float64), dtype=f32)
+    if fov is not None:
+        fov = (torch.as_tensor(np.asarray(fov[0], dtype=np.float64).reshape(-1), dtype=f32), float(fov[1]))
     wn2 = config.normal_weight ** 2
     mix = config.point_to_point
     slack = config.tangential_slack
@@ -332,6 +390,7 @@ def optimize_motion(
             cand_safe = torch.where(cand_valid, cand, torch.zeros_like(cand))
             S_cand = S[cand_safe]  # (K, P, 3) source points of each box's candidates (constant)
             NS_cand = NS[cand_safe]
+            cos_cand = _facing(S_cand, NS_cand, O)  # how they face the sensor in the source
         if K:
             w = soft_membership_gathered(S_cand, ~cand_valid, boxes, alpha)  # (K, P)
             ce = boxes[:, :3] @ Re.T + te  # (K, 3) ego-moved box centres
@@ -352,9 +411,13 @@ def optimize_motion(
                         q = Sb.detach()[active].numpy()
                         idx_fg[active] = torch.as_tensor(index.query(q, distance_upper_bound=bound)[1])
                     if config.motion_solver == "gauss-newton":
+                        gw = w.detach() * cand_valid
+                        if config.hidden_cost is not None:
+                            # Points the motion turns away from the sensor have no match to pull.
+                            gw = gw * ~_hidden(Sb.detach(), Nb.detach(), O, fov, config, cos_cand)
                         step = _gauss_newton_motion(
                             Sb.detach(), T[idx_fg], NT[idx_fg], (ce + shift).detach(),
-                            (w.detach() * cand_valid), damping=config.gn_damping, trunc=config.gn_truncation,
+                            gw, damping=config.gn_damping, trunc=config.gn_truncation,
                             slack=slack,
                         )  # (K, 3)
                         theta.add_(step[:, 0])
@@ -390,6 +453,9 @@ def optimize_motion(
         P = torch.sigmoid(logit)  # (K,)
         if K and cand.numel():
             d_fg = _robust(_pair_sq(Sb, T_fg, Nb, NT_fg, wn2, mix, slack), tau)  # (K, P)
+            if config.hidden_cost is not None:
+                unseen = torch.clamp(d_bg.detach()[cand_safe], max=config.hidden_cost)
+                d_fg = torch.where(_hidden(Sb, Nb, O, fov, config, cos_cand), unseen, d_fg)
             wp = w * P[:, None]  # (K, P)
             moving = torch.zeros(n, dtype=f32).index_add(0, cand_safe.flatten(), wp.flatten())
             static = torch.clamp(1.0 - moving, min=0.0)
@@ -441,6 +507,7 @@ def optimize_motion(
                     "iteration": it, "loss": value,
                     "ego_T": _to_T(ego()), "boxes": current_boxes().double().numpy(),
                     "motion_prob": torch.sigmoid(logit).double().numpy(),
+                    "motion": torch.cat([theta[:, None], tk], dim=1).double().numpy(),
                     "warped": Se.detach().numpy().copy(),
                 })
 
