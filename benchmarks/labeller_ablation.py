@@ -36,6 +36,13 @@ VARIANTS = {
     "completion by shape only": {"keep": {"complete_by_motion": False}},
     "vertical surfaces": {"keep": {"vertical": "surfaces"}},
     "no vertical": {"keep": {"vertical": "none"}},
+    "hidden points charged in full": {"optimize": {"hidden_cost": None}},
+    "hidden cost 0.2": {"optimize": {"hidden_cost": 0.2}},
+    "hidden cost 0.3": {"optimize": {"hidden_cost": 0.3}},
+    "observe without margin": {"keep": {"observe_margins": (0.0,)}},
+    "observe with margin 0.3 only": {"keep": {"observe_margins": (0.3,)}},
+    "observe with the optimiser's slack": {"keep": {"observe_slack": None}},
+    "no extension beyond the far end": {"keep": {"complete_length": 0.0}},
 }
 
 
@@ -63,7 +70,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     cases = load_cases({"av2", "kitti94", "synthetic"}, args.synthetic_seeds)
-    print(f"{'variant':<24}{'av2 EPE/dyn':>16}{'kitti94 EPE':>13}{'synth EPE/dyn':>16}{'found':>8}")
+    print(f"{'variant':<38}{'av2 EPE/dyn':>16}{'kitti94 EPE':>13}{'synth EPE/dyn':>16}{'found':>8}")
     for name in args.variants.split(","):
         real, synth, found = {}, [], [0, 0]
         for cname, obj, g1, _, preset, _, _ in cases:
@@ -82,7 +89,7 @@ def main() -> None:
         av2 = real.get("av2-api", {})
         k94 = real.get("kitti-00", {})
         se = np.mean(synth, axis=0) if synth else (np.nan, np.nan)
-        print(f"{name:<24}{av2.get('epe3d', np.nan):>9.4f}/{av2.get('epe_dynamic', np.nan):.3f}"
+        print(f"{name:<38}{av2.get('epe3d', np.nan):>9.4f}/{av2.get('epe_dynamic', np.nan):.3f}"
               f"{k94.get('epe3d', np.nan):>13.4f}{se[0]:>9.4f}/{se[1]:.3f}{found[0]:>5}/{found[1]}")
 
 

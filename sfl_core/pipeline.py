@@ -197,14 +197,19 @@ def estimate(
     probe_cost = cost if cfg.keep.observe_slack is None else partial(
         plane_residual, index=index, tgt_normals=prep.normals2, mix=cfg.optimize.point_to_point,
         tau=cfg.optimize.truncation, slack=cfg.keep.observe_slack)
-    observed = observed_motion(prep.pc1, prep.normals1, res.boxes, box_T0, res.ego_T, probe_cost,
+    hidden = None if cfg.optimize.hidden_cost is None or not cfg.keep.observe_hidden else partial(
+        hidden_from_sensor, sensor=cfg.preprocess.sensor_origin, fov=fov,
+        min_cos=cfg.optimize.hidden_cos, drop=cfg.optimize.hidden_drop)
+    # Once per margin; each box keeps the longest observable motion any of them finds.
+    observed = np.zeros((len(res.boxes), 2))
+    for margin in cfg.keep.observe_margins:
+        seen = observed_motion(prep.pc1, prep.normals1, res.boxes, box_T0, res.ego_T, probe_cost,
                                step=cfg.keep.observe_step, min_rise=cfg.keep.observe_rise,
                                min_mean_rise=cfg.keep.observe_mean_rise, min_rows=cfg.keep.observe_min_rows,
-                               hidden=None if cfg.optimize.hidden_cost is None or not cfg.keep.observe_hidden else partial(
-                                   hidden_from_sensor, sensor=cfg.preprocess.sensor_origin, fov=fov,
-                                   min_cos=cfg.optimize.hidden_cos, drop=cfg.optimize.hidden_drop),
-                               hidden_cost=cfg.optimize.hidden_cost or 0.0, sensor=cfg.preprocess.sensor_origin,
-                               margin=cfg.keep.observe_margin)
+                               hidden=hidden, hidden_cost=cfg.optimize.hidden_cost or 0.0,
+                               sensor=cfg.preprocess.sensor_origin, margin=margin)
+        longer = np.linalg.norm(seen, axis=1) > np.linalg.norm(observed, axis=1)
+        observed[longer] = seen[longer]
     structure = structure_share(prep.pc1, seg, res.boxes, max_extent=cfg.keep.structure_extent)
     kept, tight, counts = select_boxes(nonground, res.boxes, res.motion_prob, cfg.keep, observed=observed,
                                        structure=structure)
@@ -224,7 +229,7 @@ def estimate(
                            sensor_xy=tuple(cfg.preprocess.sensor_origin[:2]))
     if kept.any():
         _, retight, _ = select_boxes(nonground, grown, res.motion_prob, cfg.keep, observed=observed,
-                                     structure=structure)
+                                     structure=structure, only=kept)
         tight[kept] = retight[kept]
     point_box = assign_points(pair.pc1, finite, ground1, tight, kept, margin=cfg.keep.assign_margin,
                               ground_reach=cfg.keep.ground_reach, box_T=box_T, cost=cost)

@@ -302,3 +302,20 @@ def test_vertical_fov_is_the_lowest_elevation_per_sector():
     np.testing.assert_allclose(np.degrees(lo[np.abs(centres) < np.radians(140)]), -25.0, atol=0.3)
     assert np.degrees(hi) == pytest.approx(2.0, abs=0.05)
     assert _vertical_fov(pts[:50], (0, 0, 0)) is None
+
+
+def test_retightening_the_kept_boxes_does_not_let_the_others_compete_again():
+    from sfl_core.labeller.flow import KeepConfig, select_boxes
+
+    rng = np.random.default_rng(5)
+    car = np.c_[rng.uniform(-2.2, 2.2, 3000), rng.uniform(-1.0, 1.0, 3000), rng.uniform(-1.5, 0.0, 3000)]
+    # Two boxes over the same car; after completion the second (dropped before) has grown too.
+    boxes = np.array([[0.0, 0, -0.75, 4.6, 2.2, 1.6, 0.0], [1.0, 0, -0.75, 2.8, 2.2, 1.6, 0.0]])
+    prob = np.array([0.99, 0.99])
+    cfg = KeepConfig(min_points=10)
+    free, tight_free, _ = select_boxes(car, boxes, prob, cfg)
+    kept, tight, _ = select_boxes(car, boxes, prob, cfg, only=np.array([True, False]))
+    assert kept.tolist() == [True, False]
+    assert tight[0, 3] == pytest.approx(4.4, abs=0.05)  # the whole car
+    # Unrestricted, the second box splits the car with the first, both stay, each with a part.
+    assert free.all() and tight_free[0, 3] < 3.0

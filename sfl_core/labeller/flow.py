@@ -79,10 +79,12 @@ class KeepConfig:
     observe_hidden: bool = True
     """The observability test charges the points a box's motion hides from the target's sensor
     as the optimiser does (``OptimizeConfig.hidden_cost``)."""
-    observe_margin: float = 0.3
-    """The observability test scores the sampled points inside each box grown by this (m).
-    Measured: 0 loses two of the cars passing beside the ego on synthetic seeds 0-9, whose boxes
-    end 0.1-0.2 m off the side that holds the evidence."""
+    observe_margins: tuple[float, ...] = (0.0, 0.3)
+    """The observability test runs once per margin (m), over the sampled points inside each box
+    grown by it, and a box keeps the longest observable motion found. The optimiser's boxes
+    shrink towards the points that show motion and can end 0.1-0.2 m off the face that holds the
+    rest (a car passing beside the ego, measured on synthetic seeds and the AV2 mover); a grown
+    box takes in other rows that dilute the mean rise of a small far car."""
     observe_slack: float | None = 0.1
     """Tangential slack (m) of the distance in the observability test; None = the optimiser's
     (0.2). Shifting a car seen side-on along itself moves only its ends off the target, by the
@@ -471,6 +473,7 @@ def complete_boxes(
 def select_boxes(
     points: np.ndarray, boxes: np.ndarray, motion_prob: np.ndarray, config: KeepConfig,
     *, observed: np.ndarray | None = None, structure: np.ndarray | None = None,
+    only: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Decide which boxes are kept; return ``(kept (K,) bool, tightened boxes (K,7), counts (K,))``.
 
@@ -479,6 +482,8 @@ def select_boxes(
     shorter than ``config.min_observed_motion`` are not kept.
     structure: optional (K,) output of :func:`structure_share`; boxes above
     ``config.max_structure_share`` are not kept.
+    only: optional (K,) bool, the boxes allowed to be kept at all (e.g. re-tightening the kept
+    boxes after completion: the others must not compete for their points again).
     Counts are the points inside each (untightened) box, each point going to the nearest box
     centre.
     """
@@ -492,6 +497,8 @@ def select_boxes(
         cand &= np.linalg.norm(observed, axis=1) >= config.min_observed_motion
     if structure is not None:
         cand &= structure <= config.max_structure_share
+    if only is not None:
+        cand &= only
     tight = tighten_boxes(points.astype(np.float64), pb, boxes, min_size=config.min_size)
     kept = np.zeros(K, bool)
     idx = np.flatnonzero(cand)
@@ -504,6 +511,12 @@ def select_boxes(
         tight[idx] = tighten_boxes(pts, local, boxes[idx], min_size=config.min_size)
         keep = bev_nms(tight[idx], motion_prob[idx], config.nms_iou)
         kept[idx[keep]] = True
+        if len(keep) < len(idx):
+            # The boxes NMS dropped competed for points in that tightening: tighten the kept
+            # ones again among themselves, or a survivor stays shrunk to its share.
+            kidx = idx[keep]
+            local = points_in_boxes(pts, boxes[kidx], margin=config.tighten_margin)
+            tight[kidx] = tighten_boxes(pts, local, boxes[kidx], min_size=config.min_size)
     return kept, tight, counts
 
 
