@@ -319,3 +319,24 @@ def test_retightening_the_kept_boxes_does_not_let_the_others_compete_again():
     assert tight[0, 3] == pytest.approx(4.4, abs=0.05)  # the whole car
     # Unrestricted, the second box splits the car with the first, both stay, each with a part.
     assert free.all() and tight_free[0, 3] < 3.0
+
+
+def test_observability_margin_reaches_a_face_just_outside_the_box():
+    from sfl_core.labeller.flow import observed_motion
+
+    zz, yy = np.meshgrid(np.linspace(-1.5, -0.2, 12), np.linspace(-0.9, 0.9, 15))
+    face = np.c_[np.full(zz.size, 10.0), yy.ravel(), zz.ravel()]
+    normals = np.tile([-1.0, 0.0, 0.0], (len(face), 1))
+    tgt = face + [1.0, 0.0, 0.0]  # moved 1 m along +x
+    index = NNIndex(tgt)
+    nrm = np.tile([-1.0, 0.0, 0.0], (len(tgt), 1)).astype(np.float32)
+
+    def cost(p):
+        return plane_residual(p, index, nrm, mix=0.01, tau=0.5)
+
+    box = np.array([[10.4, 0.0, -0.85, 0.4, 2.0, 1.4, 0.0]])  # ends 0.2 m past the face
+    box_T = make_transform(np.eye(3), [1.0, 0.0, 0.0])[None]
+    kw = dict(step=0.3, min_rise=1.5)
+    np.testing.assert_array_equal(observed_motion(face, normals, box, box_T, np.eye(4), cost, **kw), [[0.0, 0.0]])
+    seen = observed_motion(face, normals, box, box_T, np.eye(4), cost, margin=0.3, **kw)
+    np.testing.assert_allclose(seen, [[1.0, 0.0]], atol=1e-6)
