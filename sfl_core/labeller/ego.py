@@ -43,6 +43,10 @@ class EgoInitConfig:
     """Coarse search over yaw (degrees): start, stop, step."""
     icp_distances: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1)
     """Correspondence distances (m) of the ICP stages, coarse to fine."""
+    fine_from_coarse: bool = True
+    """Also refine the best coarse candidate without the widest ICP stage: when many points move
+    together (a fifth of the scene, measured on a synthetic pair), the widest stage lets them pull
+    a good coarse start (0.08 m off) to a wrong motion (0.4 m off); the score picks the better."""
     icp_iterations: int = 30
     """Iterations per ICP stage."""
     normals_knn: int = 30
@@ -134,11 +138,15 @@ def estimate_ego(
     criteria = reg.ICPConvergenceCriteria(max_iteration=config.icp_iterations)
 
     hypotheses = [("identity", np.eye(4)), ("coarse", cands[best_coarse])]
-    for name, start in (("icp_from_coarse", cands[best_coarse]), ("icp_from_identity", np.eye(4))):
+    runs = [("icp_from_coarse", cands[best_coarse], config.icp_distances),
+            ("icp_from_identity", np.eye(4), config.icp_distances)]
+    if config.fine_from_coarse and len(config.icp_distances) > 1:
+        runs.append(("fine_icp_from_coarse", cands[best_coarse], config.icp_distances[1:]))
+    for name, start, distances in runs:
         if name == "icp_from_identity" and best_coarse == 0:
             continue
         T = start.copy()
-        for dist in config.icp_distances:
+        for dist in distances:
             est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
             T = np.asarray(reg.registration_icp(ps, pt, dist, T, est, criteria).transformation)
         hypotheses.append((name, T))
