@@ -237,3 +237,24 @@ def test_vertical_modes_run_and_bad_mode_is_refused(tiny, vertical):
     assert np.isfinite(fit.flow[tiny.pair.valid1]).all()
     with pytest.raises(ValueError, match="vertical"):
         KeepConfig(vertical="up")
+
+
+def test_ego_init_survives_a_fifth_of_the_scene_moving_together():
+    # Benchmark scene 21: seven vehicles, a fifth of the sampled points, pull plain ICP from a
+    # good coarse start to a motion 0.4 m off; the fine-only refinement of that start is kept.
+    from sfl_core.labeller.config import LABELLER_PRESETS
+    from sfl_core.labeller.ego import estimate_ego
+    from sfl_core.preprocess import preprocess
+
+    cfg = LABELLER_PRESETS["kitti"]
+    pair = simulate_pair("benchmark", seed=21).pair
+    prep = preprocess(pair, cfg.preprocess)
+
+    def error(ego_cfg):
+        T, report = estimate_ego(prep.pc1, prep.pc2, config=ego_cfg, tgt_normals=prep.normals2)
+        return float(np.linalg.norm((np.linalg.inv(pair.ego_T) @ T)[:3, 3])), report
+
+    err, report = error(cfg.ego)
+    assert err < 0.03 and report["chosen"] == "fine_icp_from_coarse"  # the polish refines it later
+    plain, _ = error(dataclasses.replace(cfg.ego, fine_from_coarse=False))
+    assert plain > 0.2
