@@ -44,9 +44,10 @@ class EgoInitConfig:
     icp_distances: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1)
     """Correspondence distances (m) of the ICP stages, coarse to fine."""
     fine_from_coarse: bool = True
-    """Also refine the best coarse candidate without the widest ICP stage: when many points move
-    together (a fifth of the scene, measured on a synthetic pair), the widest stage lets them pull
-    a good coarse start (0.08 m off) to a wrong motion (0.4 m off); the score picks the better."""
+    """When ICP from the best coarse candidate ends more than half a grid step away from it, also
+    refine the candidate without the widest ICP stage: when many points move together (a fifth
+    of the scene, measured on a synthetic pair), the widest stage lets them pull a good coarse
+    start (0.08 m off) to a wrong motion (0.4 m off); the score picks the better."""
     icp_iterations: int = 30
     """Iterations per ICP stage."""
     normals_knn: int = 30
@@ -138,18 +139,26 @@ def estimate_ego(
     criteria = reg.ICPConvergenceCriteria(max_iteration=config.icp_iterations)
 
     hypotheses = [("identity", np.eye(4)), ("coarse", cands[best_coarse])]
-    runs = [("icp_from_coarse", cands[best_coarse], config.icp_distances),
-            ("icp_from_identity", np.eye(4), config.icp_distances)]
-    if config.fine_from_coarse and len(config.icp_distances) > 1:
-        runs.append(("fine_icp_from_coarse", cands[best_coarse], config.icp_distances[1:]))
-    for name, start, distances in runs:
-        if name == "icp_from_identity" and best_coarse == 0:
-            continue
+    def icp(start: np.ndarray, distances) -> np.ndarray:
         T = start.copy()
         for dist in distances:
             est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
             T = np.asarray(reg.registration_icp(ps, pt, dist, T, est, criteria).transformation)
-        hypotheses.append((name, T))
+        return T
+
+    start = cands[best_coarse]
+    T = icp(start, config.icp_distances)
+    hypotheses.append(("icp_from_coarse", T))
+    if best_coarse != 0:
+        hypotheses.append(("icp_from_identity", icp(np.eye(4), config.icp_distances)))
+    # Refinement that left the coarse candidate's cell (more than half a grid step) may have been
+    # pulled there by points moving together: refine the candidate again from its finer stages.
+    step = 0.5 * max(config.search_forward[2], config.search_lateral[2])
+    turn = np.radians(0.5 * config.search_yaw_deg[2])
+    rel = np.linalg.inv(start) @ T
+    left = np.linalg.norm(rel[:2, 3]) > step or abs(np.arctan2(rel[1, 0], rel[0, 0])) > turn
+    if config.fine_from_coarse and len(config.icp_distances) > 1 and left:
+        hypotheses.append(("fine_icp_from_coarse", icp(start, config.icp_distances[1:])))
 
     best_name, best_T, best_score = "", np.eye(4), np.inf
     for name, T in hypotheses:
