@@ -26,9 +26,9 @@ from .labeller.flow import (
     ground_rises, vertical_offsets,
 )
 from .labeller.optimize import optimize_motion
-from .ops.boxes import bev_iou
+from .ops.boxes import PointTree, bev_iou
 from .ops.knn import NNIndex
-from .ops.so3 import yaw_rotation
+from .ops.so3 import settle_transform, yaw_rotation
 from .preprocess.pipeline import PreparedPair, preprocess
 from .types import ScanPair
 
@@ -113,8 +113,7 @@ def polish_ego(
         res = reg.registration_icp(src, tgt, dist, T, est, reg.ICPConvergenceCriteria(
             relative_fitness=config.tolerance, relative_rmse=config.tolerance, max_iteration=config.iterations))
         T = np.array(res.transformation)
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    T[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    T = settle_transform(T)
     delta = np.linalg.inv(ego_T) @ T
     return T, {"fitness": float(res.fitness), "shift_m": float(np.linalg.norm(delta[:3, 3]))}
 
@@ -211,7 +210,8 @@ def estimate(
         longer = np.linalg.norm(seen, axis=1) > np.linalg.norm(observed, axis=1)
         observed[longer] = seen[longer]
     structure = structure_share(prep.pc1, seg, res.boxes, max_extent=cfg.keep.structure_extent)
-    kept, tight, counts = select_boxes(nonground, res.boxes, res.motion_prob, cfg.keep, observed=observed,
+    nonground_tree = PointTree(nonground)  # shared by the box queries on these rows
+    kept, tight, counts = select_boxes(nonground_tree, res.boxes, res.motion_prob, cfg.keep, observed=observed,
                                        structure=structure)
     motion = res.motion.copy()
     motion[:, 1:3] = observed
@@ -228,7 +228,7 @@ def estimate(
                            extend_length=cfg.keep.complete_length,
                            sensor_xy=tuple(cfg.preprocess.sensor_origin[:2]))
     if kept.any():
-        _, retight, _ = select_boxes(nonground, grown, res.motion_prob, cfg.keep, observed=observed,
+        _, retight, _ = select_boxes(nonground_tree, grown, res.motion_prob, cfg.keep, observed=observed,
                                      structure=structure, only=kept)
         tight[kept] = retight[kept]
     point_box = assign_points(pair.pc1, finite, ground1, tight, kept, margin=cfg.keep.assign_margin,

@@ -324,3 +324,21 @@ def test_tighten_boxes_shrinks_to_the_points():
 def test_bad_input_raises_value_error(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_a_shared_point_tree_gives_the_same_answers():
+    from sfl_core.ops.boxes import PointTree, box_point_pairs, points_in_boxes, points_in_boxes_mask
+
+    rng = np.random.default_rng(7)
+    pts = rng.uniform(-10, 10, (3000, 3))
+    pts[::97] = np.nan  # non-finite rows stay outside every box
+    boxes = np.c_[rng.uniform(-8, 8, (20, 3)), rng.uniform(0.5, 4, (20, 3)), rng.uniform(-3, 3, 20)]
+    tree = PointTree(pts)
+    for margin in (0.0, 0.3, -0.2):
+        np.testing.assert_array_equal(points_in_boxes(tree, boxes, margin=margin),
+                                      points_in_boxes(pts, boxes, margin=margin))
+        np.testing.assert_array_equal(points_in_boxes_mask(tree, boxes, margin=margin),
+                                      points_in_boxes_mask(pts, boxes, margin=margin))
+        for a, b in zip(box_point_pairs(tree, boxes, margin=margin), box_point_pairs(pts, boxes, margin=margin)):
+            np.testing.assert_array_equal(a, b)
+    assert (points_in_boxes(tree, boxes) >= 0).any()

@@ -163,3 +163,16 @@ def test_torch_exp_matches_numpy_and_has_finite_gradients_at_zero():
     yaw = torch.tensor([0.4, -2.0], dtype=torch.float64)
     np.testing.assert_allclose(so3.yaw_rotation_torch(yaw).numpy(), so3.yaw_rotation(yaw.numpy()), atol=1e-15)
     np.testing.assert_allclose(so3.hat_torch(torch.tensor(w)).numpy(), so3.hat(w))
+
+
+def test_settle_transform_absorbs_last_bit_noise_and_stays_rigid():
+    from sfl_core.ops.so3 import is_rigid, make_transform, settle_transform, so3_exp
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        T = make_transform(so3_exp(rng.normal(size=3) * 0.1), rng.normal(size=3))
+        noisy = T + rng.normal(size=(4, 4)) * 1e-15 * np.r_[np.ones((3, 4)), np.zeros((1, 4))]
+        a, b = settle_transform(T), settle_transform(noisy)
+        np.testing.assert_array_equal(a, b)
+        assert is_rigid(a, atol=1e-12)
+        np.testing.assert_allclose(a, T, atol=2e-9)

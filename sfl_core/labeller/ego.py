@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..ops.knn import NNIndex
-from ..ops.so3 import make_transform, yaw_rotation
+from ..ops.so3 import make_transform, settle_transform, yaw_rotation
 from .distance import plane_residual
 
 
@@ -167,7 +167,4 @@ def estimate_ego(
         if s < best_score:
             best_name, best_T, best_score = name, T, s
     report["chosen"] = best_name
-    # Project onto SO(3) to remove the drift of repeated float products.
-    U, _, Vt = np.linalg.svd(best_T[:3, :3])
-    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-    return make_transform(R, best_T[:3, 3]), report
+    return settle_transform(best_T), report

@@ -15,7 +15,7 @@ from typing import Callable, Literal
 
 import numpy as np
 
-from ..ops.boxes import box_point_pairs, bev_nms, points_in_boxes, tighten_boxes
+from ..ops.boxes import PointTree, bev_nms, box_point_pairs, points_in_boxes, tighten_boxes
 from ..ops.so3 import make_transform, yaw_rotation
 from .distance import facing_cosine
 
@@ -471,13 +471,14 @@ def complete_boxes(
 
 
 def select_boxes(
-    points: np.ndarray, boxes: np.ndarray, motion_prob: np.ndarray, config: KeepConfig,
+    points: np.ndarray | PointTree, boxes: np.ndarray, motion_prob: np.ndarray, config: KeepConfig,
     *, observed: np.ndarray | None = None, structure: np.ndarray | None = None,
     only: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Decide which boxes are kept; return ``(kept (K,) bool, tightened boxes (K,7), counts (K,))``.
 
-    points: (N,3) finite non-ground source points at full resolution, source frame.
+    points: (N,3) finite non-ground source points at full resolution, source frame (or a
+    :class:`~sfl_core.ops.boxes.PointTree` over them, shared between calls).
     observed: optional (K,2) output of :func:`observed_motion`; boxes whose observed motion is
     shorter than ``config.min_observed_motion`` are not kept.
     structure: optional (K,) output of :func:`structure_share`; boxes above
@@ -490,7 +491,9 @@ def select_boxes(
     K = len(boxes)
     if K == 0:
         return np.zeros(0, bool), boxes.copy(), np.zeros(0, np.int64)
-    pb = points_in_boxes(points.astype(np.float64), boxes)
+    cloud = points if isinstance(points, PointTree) else PointTree(points)
+    pts = cloud.points
+    pb = points_in_boxes(cloud, boxes)
     counts = np.bincount(pb[pb >= 0], minlength=K)
     cand = (motion_prob > config.keep_threshold) & (counts >= config.min_points)
     if observed is not None:
@@ -499,15 +502,14 @@ def select_boxes(
         cand &= structure <= config.max_structure_share
     if only is not None:
         cand &= only
-    tight = tighten_boxes(points.astype(np.float64), pb, boxes, min_size=config.min_size)
+    tight = tighten_boxes(pts, pb, boxes, min_size=config.min_size)
     kept = np.zeros(K, bool)
     idx = np.flatnonzero(cand)
     if len(idx):
         # Candidates are tightened among themselves (other boxes do not compete for points),
         # over the points within ``tighten_margin`` of them, so that a box fitted on a sample
         # takes in the full-resolution points along its faces.
-        pts = points.astype(np.float64)
-        local = points_in_boxes(pts, boxes[idx], margin=config.tighten_margin)
+        local = points_in_boxes(cloud, boxes[idx], margin=config.tighten_margin)
         tight[idx] = tighten_boxes(pts, local, boxes[idx], min_size=config.min_size)
         keep = bev_nms(tight[idx], motion_prob[idx], config.nms_iou)
         kept[idx[keep]] = True
@@ -515,7 +517,7 @@ def select_boxes(
             # The boxes NMS dropped competed for points in that tightening: tighten the kept
             # ones again among themselves, or a survivor stays shrunk to its share.
             kidx = idx[keep]
-            local = points_in_boxes(pts, boxes[kidx], margin=config.tighten_margin)
+            local = points_in_boxes(cloud, boxes[kidx], margin=config.tighten_margin)
             tight[kidx] = tighten_boxes(pts, local, boxes[kidx], min_size=config.min_size)
     return kept, tight, counts
 
@@ -548,11 +550,12 @@ def assign_points(
     rows = np.flatnonzero(valid)
     if len(rows) == 0:
         return out
-    local = points_in_boxes(points[rows].astype(np.float64), reach, margin=margin)
-    inside = points_in_boxes(points[rows].astype(np.float64), boxes[kidx], margin=margin)
+    cloud = PointTree(points[rows])
+    local = points_in_boxes(cloud, reach, margin=margin)
+    inside = points_in_boxes(cloud, boxes[kidx], margin=margin)
     local = np.where(ground[rows], local, inside)
     if box_T is not None and cost is not None and len(kidx) > 1:
-        pb, pp = box_point_pairs(points[rows].astype(np.float64), boxes[kidx], margin=margin)
+        pb, pp = box_point_pairs(cloud, boxes[kidx], margin=margin)
         many = np.bincount(pp, minlength=len(rows)) > 1
         sel = many[pp] & ~ground[rows][pp]
         if sel.any():

@@ -65,6 +65,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ..ops.boxes import PointTree
 from ..ops.knn import NNIndex
 from ..ops.membership import box_candidates, soft_membership_gathered
 from ..ops.so3 import so3_exp_torch, yaw_rotation_torch
@@ -312,6 +313,7 @@ def optimize_motion(
     R0 = torch.as_tensor(ego_T0[:3, :3], dtype=f32)
     t0 = torch.as_tensor(ego_T0[:3, 3], dtype=f32)
     A = torch.as_tensor(anchors, dtype=f32).reshape(K, 7)
+    src_tree = PointTree(src)  # the candidate queries all run on the source sample
     O = torch.as_tensor(np.asarray(sensor, dtype=np.float64), dtype=f32)
     if fov is not None:
         fov = (torch.as_tensor(np.asarray(fov[0], dtype=np.float64).reshape(-1), dtype=f32), float(fov[1]))
@@ -383,7 +385,7 @@ def optimize_motion(
 
         new_candidates = it % config.candidates_every == 0
         if new_candidates and K:
-            c_np = box_candidates(src, boxes.detach().double().numpy(), margin=config.candidate_margin,
+            c_np = box_candidates(src_tree, boxes.detach().double().numpy(), margin=config.candidate_margin,
                                   max_points=config.max_candidates)
             cand = torch.as_tensor(c_np)
             cand_valid = cand >= 0  # (K, P)

@@ -35,6 +35,7 @@ from .so3 import make_transform as make_transform
 from .so3 import rotation_about_point as rotation_about_point
 from .so3 import se3_compose as se3_compose
 from .so3 import se3_inverse as se3_inverse
+from .so3 import settle_transform as settle_transform
 from .so3 import so3_exp as so3_exp
 from .so3 import so3_log as so3_log
 from .so3 import vee as vee
@@ -61,6 +62,7 @@ __all__ = [
     "rotation_about_point",
     "se3_compose",
     "se3_inverse",
+    "settle_transform",
     "so3_exp",
     "so3_log",
     "tighten_boxes",

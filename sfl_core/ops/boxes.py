@@ -40,6 +40,7 @@ import numpy as np
 from .so3 import yaw_rotation
 
 __all__ = [
+    "PointTree",
     "yaw_to_matrix",
     "box_corners",
     "boxes_to_corners",
@@ -87,6 +88,31 @@ def _check_points(name: str, points) -> np.ndarray:
     if arr.dtype.kind not in "fiu":
         raise ValueError(f"{name} must be a numeric array, got dtype {arr.dtype}")
     return arr.astype(np.float64, copy=False)
+
+
+class PointTree:
+    """A point cloud with a KD-tree over its finite rows, built once.
+
+    Every box query (:func:`points_in_boxes`, :func:`points_in_boxes_mask`,
+    :func:`box_point_pairs`) builds such a tree over its points; pass a ``PointTree`` in place
+    of the points to share one tree between several queries on the same cloud.
+
+    points: (N, 3) float, sensor frame (converted to float64; keep ``.points`` for other uses).
+    """
+
+    def __init__(self, points: np.ndarray) -> None:
+        from scipy.spatial import cKDTree  # imported here: scipy.spatial takes 0.25 s to import
+
+        self.points = _check_points("points", points)
+        self.finite_rows = np.flatnonzero(np.isfinite(self.points).all(axis=1))
+        self.tree = cKDTree(self.points[self.finite_rows]) if self.finite_rows.size else None
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def _as_tree(points) -> PointTree:
+    return points if isinstance(points, PointTree) else PointTree(points)
 
 
 def _check_margin(margin) -> float:
@@ -142,20 +168,18 @@ def boxes_to_local(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
 
 
 def _pairs(
-    pts: np.ndarray, bx: np.ndarray, margin: float, workers: int
+    cloud: PointTree, bx: np.ndarray, margin: float, workers: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(box, point) pairs with the point inside the box grown by ``margin``, and their squared
     centre distances, sorted by box then point."""
     empty = np.zeros(0, dtype=np.int64)
-    finite_rows = np.flatnonzero(np.isfinite(pts).all(axis=1))
+    finite_rows = cloud.finite_rows
     half = 0.5 * bx[:, 3:6] + margin  # (K, 3)
     usable = np.flatnonzero(np.all(half >= 0, axis=1))
     if finite_rows.size == 0 or usable.size == 0:
         return empty, empty, np.zeros(0)
-    fpts = pts[finite_rows]
-    from scipy.spatial import cKDTree  # imported here: scipy.spatial takes 0.25 s to import
-
-    tree = cKDTree(fpts)
+    fpts = cloud.points[finite_rows]
+    tree = cloud.tree
     # The slack keeps points exactly on a corner, which the tree may exclude by rounding.
     radius = np.linalg.norm(half, axis=1) * (1 + 1e-9) + 1e-9
     out_b, out_p, out_d = [], [], []
@@ -189,12 +213,13 @@ def box_point_pairs(
     circumscribed radius, then the candidates are tested exactly in the box frame, so the cost
     is about the number of candidate pairs, not ``N * K``.
 
-    points: (N, 3) float, sensor frame. boxes: (K, 7) float. workers: threads for scipy.
+    points: (N, 3) float, sensor frame, or a :class:`PointTree` over them. boxes: (K, 7) float.
+    workers: threads for scipy.
     Returns ``(box_idx (P,), point_idx (P,))`` int64, sorted by box then point.
     """
-    pts = _check_points("points", points)
+    cloud = _as_tree(points)
     bx = _check_boxes("boxes", boxes)
-    b, p, _ = _pairs(pts, bx, _check_margin(margin), workers)
+    b, p, _ = _pairs(cloud, bx, _check_margin(margin), workers)
     return b, p
 
 
@@ -206,12 +231,13 @@ def points_in_boxes(
     A point inside several boxes gets the one whose centre is nearest (3D Euclidean distance;
     ties go to the lower box index). ``margin`` grows every box as in :func:`box_point_pairs`.
 
-    points: (N, 3) float, sensor frame. boxes: (K, 7) float. Returns (N,) int64 in [-1, K).
+    points: (N, 3) float, sensor frame, or a :class:`PointTree` over them. boxes: (K, 7) float.
+    Returns (N,) int64 in [-1, K).
     """
-    pts = _check_points("points", points)
+    cloud = _as_tree(points)
     bx = _check_boxes("boxes", boxes)
-    out = np.full(pts.shape[0], -1, dtype=np.int64)
-    b, p, d2 = _pairs(pts, bx, _check_margin(margin), workers)
+    out = np.full(len(cloud), -1, dtype=np.int64)
+    b, p, d2 = _pairs(cloud, bx, _check_margin(margin), workers)
     if p.size:
         order = np.lexsort((b, d2, p))
         p, b = p[order], b[order]
@@ -226,12 +252,13 @@ def points_in_boxes_mask(
 ) -> np.ndarray:
     """Dense membership: ``mask[i, k]`` is True when point i is inside box k (grown by ``margin``).
 
-    points: (N, 3) float. boxes: (K, 7) float. Returns (N, K) bool; mind the memory for large K.
+    points: (N, 3) float, or a :class:`PointTree` over them. boxes: (K, 7) float.
+    Returns (N, K) bool; mind the memory for large K.
     """
-    pts = _check_points("points", points)
+    cloud = _as_tree(points)
     bx = _check_boxes("boxes", boxes)
-    mask = np.zeros((pts.shape[0], bx.shape[0]), dtype=bool)
-    b, p, _ = _pairs(pts, bx, _check_margin(margin), workers)
+    mask = np.zeros((len(cloud), bx.shape[0]), dtype=bool)
+    b, p, _ = _pairs(cloud, bx, _check_margin(margin), workers)
     mask[p, b] = True
     return mask
 

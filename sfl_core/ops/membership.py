@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .boxes import _check_boxes, _check_margin, _check_points, _pairs
+from .boxes import _as_tree, _check_boxes, _check_margin, _pairs
 
 __all__ = ["soft_membership_dense", "soft_membership_sparse", "soft_membership_gathered", "box_candidates"]
 
@@ -147,16 +147,17 @@ def box_candidates(
     before the candidates are recomputed. Found with a KD-tree (see
     :func:`sfl_core.ops.boxes.box_point_pairs`); rows are sorted by point index.
 
-    points_np: (N, 3) float, sensor frame; non-finite rows are never candidates.
+    points_np: (N, 3) float, sensor frame, or a :class:`~sfl_core.ops.boxes.PointTree` over them
+    (reused across calls); non-finite rows are never candidates.
     boxes_np: (K, 7) float. max_points: cap on candidates per box; a box with more keeps a
     uniform random subset of that many, drawn from ``seed`` (same inputs, same output).
     Returns (K, P) int64, P = the largest candidate count (capped), padding -1.
     """
-    pts = _check_points("points_np", points_np)
+    cloud = _as_tree(points_np)
     bx = _check_boxes("boxes_np", boxes_np)
     if max_points is not None and (not isinstance(max_points, (int, np.integer)) or max_points < 1):
         raise ValueError(f"max_points must be a positive integer or None, got {max_points!r}")
-    b, p, _ = _pairs(pts, bx, _check_margin(margin), workers)
+    b, p, _ = _pairs(cloud, bx, _check_margin(margin), workers)
     k = bx.shape[0]
     counts = np.bincount(b, minlength=k)
     if max_points is not None and counts.size and counts.max() > max_points:

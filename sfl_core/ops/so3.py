@@ -30,6 +30,7 @@ __all__ = [
     "yaw_rotation",
     "rotation_about_point",
     "is_rigid",
+    "settle_transform",
     "hat_torch",
     "so3_exp_torch",
     "yaw_rotation_torch",
@@ -212,6 +213,19 @@ def rotation_about_point(R: np.ndarray, center: np.ndarray) -> np.ndarray:
     R = _as_float_array("R", R, (3, 3))
     c = _as_float_array("center", center, (3,))
     return make_transform(R, c - np.einsum("...ij,...j->...i", R, c))
+
+
+def settle_transform(T: np.ndarray, *, decimals: int = 9) -> np.ndarray:
+    """A ``(4,4)`` rigid transform rounded to ``decimals`` and projected back onto SE(3), ``(4,4)``.
+
+    Solvers that sum in parallel (Open3D's ICP) can return results that differ in their last
+    bits from run to run on the same input; rounding far below any meaningful precision (1e-9 m
+    and rad by default) makes what follows reproducible, and the projection (nearest rotation,
+    by SVD) removes both the rounding and the drift of repeated float products.
+    """
+    T = np.round(np.asarray(T, dtype=np.float64), decimals)
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    return make_transform(U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt, T[:3, 3])
 
 
 def is_rigid(T: np.ndarray, atol: float = 1e-6) -> bool:
