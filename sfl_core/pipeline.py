@@ -18,7 +18,7 @@ import numpy as np
 
 from .labeller.anchors import grid_anchors, residual_seeds, segments
 from .labeller.config import LabellerConfig, PolishConfig, resolve_labeller_config
-from .labeller.distance import hidden_from_sensor, plane_residual
+from .labeller.distance import hidden_from_sensor, plane_residual, vertical_fov
 from .labeller.ego import estimate_ego
 from .labeller.fit import MotionFit
 from .labeller.flow import (
@@ -64,23 +64,6 @@ def off_plane_part(delta: np.ndarray) -> np.ndarray:
     out[:3, :3] = yaw_rotation(-yaw) @ delta[:3, :3]
     out[2, 3] = delta[2, 3]
     return out
-
-
-def _vertical_fov(points: np.ndarray, sensor, *, bins: int = 360, margin_deg: float = 0.5):
-    """What a scan's lidar saw, seen from ``sensor``: ``(lowest (bins,), highest)`` elevation in
-    radians, the lowest per azimuth sector of ``360 / bins`` degrees (below it lie the field of
-    view's edge and the ego vehicle's own shadow), each widened by ``margin_deg``. A sector
-    without rows takes the lowest over all. None for fewer than 100 finite rows."""
-    p = points[np.isfinite(points).all(axis=1)].astype(np.float64) - np.asarray(sensor, dtype=np.float64)
-    if len(p) < 100:
-        return None
-    el = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
-    az = np.floor((np.arctan2(p[:, 1], p[:, 0]) + np.pi) / (2 * np.pi) * bins).astype(np.int64) % bins
-    lo = np.full(bins, np.inf)
-    np.minimum.at(lo, az, el)
-    lo[~np.isfinite(lo)] = el.min()
-    m = np.radians(margin_deg)
-    return lo - m, float(el.max() + m)
 
 
 def polish_ego(
@@ -175,7 +158,7 @@ def estimate(
     timings["anchors"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    fov = _vertical_fov(pair.pc2[pair.valid2], cfg.preprocess.sensor_origin)
+    fov = vertical_fov(pair.pc2[pair.valid2], cfg.preprocess.sensor_origin)
     res = optimize_motion(
         prep.pc1, prep.normals1, prep.pc2, prep.normals2, ego_T0=ego0, anchors=anchors,
         init_motion=motion0, init_logit=logits, config=cfg.optimize, index=index,
@@ -193,9 +176,7 @@ def estimate(
     box_T0 = box_transforms(res.ego_T, res.boxes, res.motion)
     cost = partial(plane_residual, index=index, tgt_normals=prep.normals2, mix=cfg.optimize.point_to_point,
                    tau=cfg.optimize.truncation, slack=cfg.optimize.tangential_slack)
-    probe_cost = cost if cfg.keep.observe_slack is None else partial(
-        plane_residual, index=index, tgt_normals=prep.normals2, mix=cfg.optimize.point_to_point,
-        tau=cfg.optimize.truncation, slack=cfg.keep.observe_slack)
+    probe_cost = cost if cfg.keep.observe_slack is None else partial(cost, slack=cfg.keep.observe_slack)
     hidden = None if cfg.optimize.hidden_cost is None or not cfg.keep.observe_hidden else partial(
         hidden_from_sensor, sensor=cfg.preprocess.sensor_origin, fov=fov,
         min_cos=cfg.optimize.hidden_cos, drop=cfg.optimize.hidden_drop)

@@ -285,7 +285,7 @@ def test_a_face_turned_away_or_moved_below_the_field_of_view_is_hidden_a_grazing
 
 
 def test_vertical_fov_is_the_lowest_elevation_per_sector():
-    from sfl_core.pipeline import _vertical_fov
+    from sfl_core.labeller.distance import vertical_fov
 
     rng = np.random.default_rng(4)
     az = rng.uniform(-np.pi, np.pi, 20000)
@@ -295,13 +295,13 @@ def test_vertical_fov_is_the_lowest_elevation_per_sector():
     el[rear] = np.radians(rng.uniform(-15.0, 2.0, rear.sum()))
     r = rng.uniform(5, 40, 20000)
     pts = np.c_[r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)] + [1.0, 0.0, 1.5]
-    lo, hi = _vertical_fov(pts, (1.0, 0.0, 1.5), bins=36, margin_deg=0.0)
+    lo, hi = vertical_fov(pts, (1.0, 0.0, 1.5), bins=36, margin_deg=0.0)
     assert lo.shape == (36,)
     centres = np.radians(-180 + 10 * np.arange(36) + 5)
     np.testing.assert_allclose(np.degrees(lo[np.abs(centres) > np.radians(160)]), -15.0, atol=0.3)
     np.testing.assert_allclose(np.degrees(lo[np.abs(centres) < np.radians(140)]), -25.0, atol=0.3)
     assert np.degrees(hi) == pytest.approx(2.0, abs=0.05)
-    assert _vertical_fov(pts[:50], (0, 0, 0)) is None
+    assert vertical_fov(pts[:50], (0, 0, 0)) is None
 
 
 def test_retightening_the_kept_boxes_does_not_let_the_others_compete_again():

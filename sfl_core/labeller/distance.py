@@ -49,17 +49,40 @@ def hidden_from_sensor(
     sensor there); a point then counts as turned away only when the motion lowered its cosine
     by more than ``drop`` (noisy normals on surfaces seen at grazing angles in the source stay).
     """
-    ray = np.asarray(sensor, dtype=np.float64) - pts
     cos = facing_cosine(pts, normals, sensor)
     out = cos < min_cos
     if source_cos is not None:
         out &= cos < source_cos - drop
     if fov is not None:
         lo, hi = np.asarray(fov[0], dtype=np.float64).reshape(-1), float(fov[1])
-        el = np.arctan2(-ray[:, 2], np.hypot(ray[:, 0], ray[:, 1]))
-        az = np.floor((np.arctan2(-ray[:, 1], -ray[:, 0]) + np.pi) / (2 * np.pi) * len(lo)).astype(np.int64) % len(lo)
+        el, az = _elevation_sector(pts - np.asarray(sensor, dtype=np.float64), len(lo))
         out |= (el < lo[az]) | (el > hi)
     return out
+
+
+def vertical_fov(points: np.ndarray, sensor, *, bins: int = 360, margin_deg: float = 0.5):
+    """What a scan's lidar saw, seen from ``sensor``: ``(lowest (bins,), highest)`` elevation in
+    radians, the lowest per azimuth sector of ``360 / bins`` degrees (below it lie the field of
+    view's edge and the ego vehicle's own shadow), each widened by ``margin_deg``. A sector
+    without rows takes the lowest over all. None for fewer than 100 finite rows. This is the
+    ``fov`` of :func:`hidden_from_sensor`."""
+    p = points[np.isfinite(points).all(axis=1)].astype(np.float64) - np.asarray(sensor, dtype=np.float64)
+    if len(p) < 100:
+        return None
+    el, az = _elevation_sector(p, bins)
+    lo = np.full(bins, np.inf)
+    np.minimum.at(lo, az, el)
+    lo[~np.isfinite(lo)] = el.min()
+    m = np.radians(margin_deg)
+    return lo - m, float(el.max() + m)
+
+
+def _elevation_sector(offset: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Elevation (rad) and azimuth sector (``bins`` sectors from -180 degrees) of offsets
+    ``(P,3)`` from the sensor, ``((P,), (P,) int64)``."""
+    el = np.arctan2(offset[:, 2], np.hypot(offset[:, 0], offset[:, 1]))
+    az = np.floor((np.arctan2(offset[:, 1], offset[:, 0]) + np.pi) / (2 * np.pi) * bins).astype(np.int64) % bins
+    return el, az
 
 
 def facing_cosine(pts: np.ndarray, normals: np.ndarray, sensor) -> np.ndarray:

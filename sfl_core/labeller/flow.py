@@ -177,9 +177,9 @@ def observed_motion(
                 return float(cost(m).sum())
         else:
             unseen = np.minimum(cost(src @ ego_T[:3, :3].T + ego_T[:3, 3]), hidden_cost)
-            moved_normals = normals[rows].astype(np.float64) @ T[:3, :3].T
-
-            was = facing_cosine(src, normals[rows].astype(np.float64), sensor)
+            src_normals = normals[rows].astype(np.float64)
+            moved_normals = src_normals @ T[:3, :3].T
+            was = facing_cosine(src, src_normals, sensor)
 
             def seen(m):
                 return float(np.where(hidden(m, moved_normals, source_cos=was), unseen, cost(m)).sum())

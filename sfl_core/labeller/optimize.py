@@ -198,11 +198,11 @@ def _hidden(pts, normals, sensor, fov, config, was):
     must lower by ``config.hidden_drop`` (see ``distance.hidden_from_sensor``)."""
     import torch
 
-    ray = sensor - pts
     cos = _facing(pts, normals, sensor)
     out = (cos < config.hidden_cos) & (cos < was - config.hidden_drop)
     if fov is not None:
         lo, hi = fov
+        ray = sensor - pts
         el = torch.atan2(-ray[..., 2], torch.sqrt(ray[..., 0] ** 2 + ray[..., 1] ** 2 + 1e-9))
         B = len(lo)
         az = torch.floor((torch.atan2(-ray[..., 1], -ray[..., 0]) + np.pi) / (2 * np.pi) * B).long() % B
@@ -293,7 +293,7 @@ def optimize_motion(
     on_step: called every ``step_every`` iterations with a dict (iteration, loss, ego_T, boxes,
     motion_prob, motion, warped); not called (and nothing extra computed) when None.
     sensor: (3,) the lidar's position in the source frame (and, the same offset, in the target's).
-    fov: what the target's lidar covered (``pipeline._vertical_fov``): (lowest elevation per
+    fov: what the target's lidar covered (``distance.vertical_fov``): (lowest elevation per
     azimuth sector (B,), highest) in radians, for ``config.hidden_cost``; None = no limit.
     """
     import torch
