@@ -364,13 +364,20 @@ class WebJobs:
     def describe(self, store: Store, job: dict) -> dict:
         """A job row with what the page shows: ``task`` (label / optimise / export), ``progress``
         (0-1), ``live`` (figures of a job this server runs: iteration, loss, updates_per_s, ...),
-        ``error`` (why this server's thread stopped, if it did)."""
+        ``error`` (why this server's thread stopped, if it did). A job whose row is done while this
+        server's thread for it still runs (it shows the new fit in the 3D view after the row is
+        finished) reads ``running`` until that thread ends."""
         out = dict(job)
         params = job.get("params") or {}
         out["task"] = params.get("task") or job["kind"]
         with self._lock:
             run = self._runs.get(self._key(store.root, job["id"]))
         live = dict(run.live) if run is not None else None
+        if run is not None and job["state"] == "done" and not run.finished.is_set():
+            # The row is finished but this server's thread still has work to do after it (showing
+            # the new fit in the 3D view): the job is not done for whoever polls it until then.
+            job = {**job, "state": "running"}
+            out["state"] = "running"
         total = job["total"] or 0
         if job["state"] != "running":
             progress = 1.0 if job["state"] == "done" else (job["done"] + job["failed"]) / total if total else 0.0
