@@ -1,7 +1,8 @@
 """sfl_core: the scene flow auto-labelling library (numpy at its edges, torch inside).
 
-The public surface is re-exported here. Names that need torch (``estimate``, ``LabellerConfig``,
-``LABELLER_PRESETS``) are imported on first use, so ``import sfl_core`` stays light.
+The public surface is re-exported here. ``estimate`` needs torch and is imported on first use,
+so ``import sfl_core`` stays light (the labeller's configs and presets import neither torch nor
+open3d).
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ from .io import load_pair as load_pair
 from .io import load_scan as load_scan
 from .io import load_sequence as load_sequence
 from .io import save_pair as save_pair
+from .labeller.config import LABELLER_PRESETS as LABELLER_PRESETS
+from .labeller.config import LabellerConfig as LabellerConfig
 from .labeller.fit import MotionFit as MotionFit
 from .labeller.fit import load_fit as load_fit
 from .labeller.fit import save_fit as save_fit
@@ -37,14 +40,9 @@ from .types import Scan as Scan
 from .types import ScanPair as ScanPair
 
 if TYPE_CHECKING:
-    from .labeller.config import LABELLER_PRESETS, LabellerConfig
     from .pipeline import estimate
 
-_LAZY = {
-    "estimate": ("sfl_core.pipeline", "estimate"),
-    "LabellerConfig": ("sfl_core.labeller.config", "LabellerConfig"),
-    "LABELLER_PRESETS": ("sfl_core.labeller.config", "LABELLER_PRESETS"),
-}
+_LAZY = {"estimate": ("sfl_core.pipeline", "estimate")}
 
 
 def __getattr__(name: str):

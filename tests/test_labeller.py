@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -214,8 +216,19 @@ def test_documented_switches_run(tiny, change):
         assert fit.info["terms"]["reverse"] > 0
 
 
+@pytest.mark.parametrize("code", [
+    "import sfl_core.labeller.config",
+    "from sfl_core.labeller.config import LABELLER_PRESETS, resolve_labeller_config; resolve_labeller_config('kitti')",
+    "import sfl_core; sfl_core.LABELLER_PRESETS['fast'].to_dict()",
+])
+def test_configs_and_presets_import_without_torch(code):
+    check = code + "\nimport sys\nbad = [m for m in ('torch', 'open3d') if m in sys.modules]\nassert not bad, bad"
+    result = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+
+
 def test_optimize_config_rejects_bad_switches():
-    from sfl_core.labeller.optimize import OptimizeConfig
+    from sfl_core.labeller.config import OptimizeConfig
 
     with pytest.raises(ValueError, match="alpha_rule"):
         OptimizeConfig(alpha_rule="sideways")
@@ -227,8 +240,7 @@ def test_optimize_config_rejects_bad_switches():
 def test_vertical_modes_run_and_bad_mode_is_refused(tiny, vertical):
     import torch
 
-    from sfl_core.labeller.config import LABELLER_PRESETS
-    from sfl_core.labeller.flow import KeepConfig
+    from sfl_core.labeller.config import LABELLER_PRESETS, KeepConfig
     from sfl_core.pipeline import estimate
 
     torch.set_num_threads(1)

@@ -231,7 +231,8 @@ def test_hidden_points_numpy_and_torch_agree_with_a_naive_reading():
     import torch
 
     from sfl_core.labeller.distance import hidden_from_sensor
-    from sfl_core.labeller.optimize import OptimizeConfig, _hidden
+    from sfl_core.labeller.config import OptimizeConfig
+    from sfl_core.labeller.optimize import _hidden
 
     rng = np.random.default_rng(3)
     pts = rng.uniform(-20, 20, (4000, 3)) * [1, 1, 0.1]
@@ -305,7 +306,8 @@ def test_vertical_fov_is_the_lowest_elevation_per_sector():
 
 
 def test_retightening_the_kept_boxes_does_not_let_the_others_compete_again():
-    from sfl_core.labeller.flow import KeepConfig, select_boxes
+    from sfl_core.labeller.config import KeepConfig
+    from sfl_core.labeller.flow import select_boxes
 
     rng = np.random.default_rng(5)
     car = np.c_[rng.uniform(-2.2, 2.2, 3000), rng.uniform(-1.0, 1.0, 3000), rng.uniform(-1.5, 0.0, 3000)]

@@ -17,63 +17,14 @@ for sensors mounted high (KITTI, nuScenes) and for ego frames with their origin 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from ..ops.boxes import box_point_pairs, points_in_boxes
 from ..ops.knn import NNIndex
 from ..ops.planar_icp import planar_icp
 from ..ops.so3 import yaw_rotation
+from .config import AnchorConfig
 from .distance import plane_residual
-
-
-@dataclass(frozen=True)
-class AnchorConfig:
-    """Anchor layout and the residual seeding."""
-
-    layout: str = "grid"
-    """"grid" (staggered grid, filtered to non-empty anchors) or "none" (seeds only)."""
-    x_range: tuple[float, float] = (-34.0, 34.0)
-    """Grid extent along x (m): start (inclusive), stop (exclusive)."""
-    y_range: tuple[float, float] = (-34.0, 34.0)
-    """Grid extent along y (m)."""
-    x_step: float = 4.0
-    """Spacing of grid rows along x (m)."""
-    y_step: float = 6.0
-    """Spacing of anchors within a row along y (m)."""
-    stagger: float = 3.0
-    """Shift along y (m) of every other row."""
-    size: tuple[float, float, float] = (4.875, 2.0, 1.875)
-    """(l, w, h) of every grid anchor (m)."""
-    yaw: float = 0.0
-    """Heading of every grid anchor (rad); 0 puts the long side along +x, the usual road direction."""
-    height_above_ground: float = 0.95
-    """Anchor centre height above the ground under the sensor (m)."""
-    min_points: int = 10
-    """A grid anchor is kept only if it holds at least this many source points."""
-    seed_residual: float = 0.15
-    """Source points whose ego-warped NN distance exceeds this (m) may belong to movers."""
-    seed_cluster_eps: float = 0.8
-    """DBSCAN neighbourhood (m) for clustering residual points."""
-    seed_min_points: int = 8
-    """Minimum residual points for a cluster to become a seed."""
-    seed_search: float = 2.0
-    """Translation search half-width (m) for a seed's initial motion (20 m/s at 10 Hz)."""
-    seed_min_gain: float = 0.03
-    """A seed is kept only if its best motion lowers the truncated NN cost by this much (m)."""
-    seed_overlap: float = 0.0
-    """Grid anchors covering more than this share of a seed's footprint (or the seed more than
-    this share of theirs) are dropped in favour of the seed. 0 = any overlap: a grid anchor over
-    part of a seeded vehicle takes some of its points and competes with the seed for the rest
-    (measured on the synthetic scenes: 0.3 -> 0 finds 31 instead of 30 of 38 movers and halves
-    the mean EPE, as the cars alongside the ego stop losing to a half-covering anchor)."""
-    max_seeds: int = 40
-    """At most this many seeds (the largest clusters first)."""
-    segment_eps: float = 0.6
-    """Points closer than this (m) belong to one connected piece (object) of the cloud."""
-    seed_object_radius: float = 4.0
-    """A seed takes the points of its pieces within this distance (m) of its residual cluster."""
 
 
 def grid_anchors(points: np.ndarray, config: AnchorConfig, *, ground_z: float) -> np.ndarray:

@@ -1,14 +1,278 @@
-"""The auto-labeller's configuration: one frozen record per step, and named presets."""
+"""The auto-labeller's configuration: one frozen record per step, and named presets.
+
+Every step's settings live here, beside :class:`LabellerConfig` that gathers them, so listing the
+presets or reading a stored fit's config needs neither torch nor open3d. The steps that use them:
+
+- :class:`EgoInitConfig`: :func:`sfl_core.labeller.ego.estimate_ego`;
+- :class:`AnchorConfig`: :mod:`sfl_core.labeller.anchors`;
+- :class:`OptimizeConfig`: :func:`sfl_core.labeller.optimize.optimize_motion`;
+- :class:`KeepConfig`: :mod:`sfl_core.labeller.flow`;
+- :class:`PolishConfig`: :func:`sfl_core.pipeline.polish_ego`.
+"""
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
+from typing import Literal
 
 from ..preprocess.pipeline import PREPROCESS_PRESETS, PreprocessConfig
-from .anchors import AnchorConfig
-from .ego import EgoInitConfig
-from .flow import KeepConfig
-from .optimize import OptimizeConfig
+
+ALPHA_RULES = ("fixed", "anneal", "paper", "official")
+"""How the optimiser's membership slope changes (see :mod:`sfl_core.labeller.optimize`)."""
+
+MOTION_SOLVERS = ("gauss-newton", "adam")
+"""How the optimiser updates the per-box motions (see :attr:`OptimizeConfig.motion_solver`)."""
+
+VERTICAL_MODES = ("ground", "surfaces", "none")
+"""How kept boxes get their rise relative to the ego motion (see :attr:`KeepConfig.vertical`)."""
+
+
+@dataclass(frozen=True)
+class EgoInitConfig:
+    """How the initial ego motion is found."""
+
+    score_truncation: float = 0.3
+    """tau (m): nearest-neighbour distances are capped at this in the candidate score."""
+    score_points: int = 1024
+    """Source points (deterministic subsample) used to score coarse candidates."""
+    search_forward: tuple[float, float, float] = (-2.0, 2.0, 0.5)
+    """Coarse search over forward translation (m): start, stop, step (0.1 s at up to 20 m/s)."""
+    search_lateral: tuple[float, float, float] = (-0.5, 0.5, 0.5)
+    """Coarse search over sideways translation (m): start, stop, step."""
+    search_yaw_deg: tuple[float, float, float] = (-3.0, 3.0, 1.5)
+    """Coarse search over yaw (degrees): start, stop, step."""
+    icp_distances: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1)
+    """Correspondence distances (m) of the ICP stages, coarse to fine."""
+    fine_from_coarse: bool = True
+    """When ICP from the best coarse candidate ends more than half a grid step away from it, also
+    refine the candidate without the widest ICP stage: when many points move together (a fifth
+    of the scene, measured on a synthetic pair), the widest stage lets them pull a good coarse
+    start (0.08 m off) to a wrong motion (0.4 m off); the score picks the better."""
+    icp_iterations: int = 30
+    """Iterations per ICP stage."""
+    normals_knn: int = 30
+    """Neighbours for the target normals used by point-to-plane ICP."""
+
+
+@dataclass(frozen=True)
+class AnchorConfig:
+    """Anchor layout and the residual seeding."""
+
+    layout: str = "grid"
+    """"grid" (staggered grid, filtered to non-empty anchors) or "none" (seeds only)."""
+    x_range: tuple[float, float] = (-34.0, 34.0)
+    """Grid extent along x (m): start (inclusive), stop (exclusive)."""
+    y_range: tuple[float, float] = (-34.0, 34.0)
+    """Grid extent along y (m)."""
+    x_step: float = 4.0
+    """Spacing of grid rows along x (m)."""
+    y_step: float = 6.0
+    """Spacing of anchors within a row along y (m)."""
+    stagger: float = 3.0
+    """Shift along y (m) of every other row."""
+    size: tuple[float, float, float] = (4.875, 2.0, 1.875)
+    """(l, w, h) of every grid anchor (m)."""
+    yaw: float = 0.0
+    """Heading of every grid anchor (rad); 0 puts the long side along +x, the usual road direction."""
+    height_above_ground: float = 0.95
+    """Anchor centre height above the ground under the sensor (m)."""
+    min_points: int = 10
+    """A grid anchor is kept only if it holds at least this many source points."""
+    seed_residual: float = 0.15
+    """Source points whose ego-warped NN distance exceeds this (m) may belong to movers."""
+    seed_cluster_eps: float = 0.8
+    """DBSCAN neighbourhood (m) for clustering residual points."""
+    seed_min_points: int = 8
+    """Minimum residual points for a cluster to become a seed."""
+    seed_search: float = 2.0
+    """Translation search half-width (m) for a seed's initial motion (20 m/s at 10 Hz)."""
+    seed_min_gain: float = 0.03
+    """A seed is kept only if its best motion lowers the truncated NN cost by this much (m)."""
+    seed_overlap: float = 0.0
+    """Grid anchors covering more than this share of a seed's footprint (or the seed more than
+    this share of theirs) are dropped in favour of the seed. 0 = any overlap: a grid anchor over
+    part of a seeded vehicle takes some of its points and competes with the seed for the rest
+    (measured on the synthetic scenes: 0.3 -> 0 finds 31 instead of 30 of 38 movers and halves
+    the mean EPE, as the cars alongside the ego stop losing to a half-covering anchor)."""
+    max_seeds: int = 40
+    """At most this many seeds (the largest clusters first)."""
+    segment_eps: float = 0.6
+    """Points closer than this (m) belong to one connected piece (object) of the cloud."""
+    seed_object_radius: float = 4.0
+    """A seed takes the points of its pieces within this distance (m) of its residual cluster."""
+
+
+@dataclass(frozen=True)
+class OptimizeConfig:
+    """Optimiser settings and loss weights."""
+
+    iterations: int = 150
+    """Maximum Adam iterations (measured: 150 is as accurate as 300 on the tuning pairs and
+    synthetic scenes; 100-120 lose on the AV2 pair's movers)."""
+    lr: float = 0.015
+    """Base learning rate (box centre, size, heading, motion translation)."""
+    lr_ego: float = 0.002
+    """Learning rate of the ego rotation vector (rad) and translation (m), relative to lr = 1 units."""
+    lr_logit: float = 0.1
+    """Learning rate of the motion-probability logits."""
+    lr_decay_power: float = 0.9
+    """Polynomial decay of every learning rate to zero over ``iterations``."""
+    nn_every: int = 5
+    """Refresh nearest-neighbour correspondences every this many iterations."""
+    candidates_every: int = 50
+    """Refresh each box's candidate points every this many iterations."""
+    candidate_margin: float = 1.0
+    """Candidates are points within the box grown by this (m): covers the sigmoid tail and motion."""
+    max_candidates: int = 256
+    """At most this many candidate points per box (a deterministic random subset)."""
+    truncation: float = 0.5
+    """tau (m): distances are capped at this in the data terms."""
+    normal_weight: float = 0.2
+    """w_n: weight of the normal difference in the [xyz, normal] distance."""
+    point_to_point: float = 0.01
+    """Weight of the point-to-point part of the distance; the rest is point-to-plane along the
+    target normal. Point-to-plane does not reward sliding along flat surfaces (walls, car sides),
+    whose in-plane motion the scans cannot observe; 1.0 and a large value approach RSF's
+    point-to-point distance."""
+    tangential_slack: float = 0.2
+    """Tangential offset (m) to the matched neighbour that costs nothing: about the spacing of
+    scan lines on a surface. Beyond it the offset counts in full, so a point cannot be explained
+    by a far-away neighbour's tangent plane."""
+    eps_motion: float = 0.03
+    """epsilon (m): cost per point of declaring it moving (lidar 0.03, nuScenes 0.04)."""
+    hidden_cost: float | None = 0.25
+    """A box's point that its motion hides from the target's sensor (turned away from it, seen
+    edge-on, or moved out of its vertical field of view) costs the smaller of this (m) and what
+    the ego motion charges it, and does not pull the box's motion; None switches this off. A
+    car passing beside the ego shows its rear face in the source and not in the target: the
+    motion explains that absence, the ego motion does not (it pays the full distance there), but
+    a point the ego motion explains well gains nothing by being hidden."""
+    hidden_cos: float = 0.05
+    """A moved point is turned away when its normal's cosine with the direction to the sensor is
+    below this (a face seen edge-on returns nothing either) ..."""
+    hidden_drop: float = 0.0
+    """... and the motion lowered that cosine by more than this: a surface seen at a grazing
+    angle in the source (noisy normals, cosines near 0) is not hidden by a motion that keeps it
+    there. Measured: without this test the AV2 pair loses its mover; 0.1 loses it too."""
+    w_heading: float = 1.0
+    """Heading term: a moving box's heading follows its x-y motion."""
+    w_yaw: float = 0.01
+    """Yaw term: penalty on squared per-box rotation angles (rad^2)."""
+    w_mass: float = 0.002
+    """Mass term: reward per point held by a moving box."""
+    w_dims: float = 0.05
+    """Dimension prior: L2 on log-size offsets from the anchor size."""
+    w_reverse: float = 0.0
+    """Reverse (target-to-warped) NN term; 0 switches it off."""
+    reverse_points: int = 4096
+    """Target points (deterministic subsample) in the reverse term."""
+    alpha: float = 8.0
+    """Membership sigmoid slope (1/m): the final or fixed value."""
+    alpha_start: float = 2.0
+    """Starting slope for the ``anneal`` rule."""
+    motion_solver: str = "gauss-newton"
+    """How per-box motions are updated: "gauss-newton" (a damped Gauss-Newton step on each box's
+    yaw and shift at every correspondence refresh, ICP-like, while Adam updates everything else)
+    or "adam" (plain gradient steps, as RSF)."""
+    gn_damping: float = 0.1
+    """Levenberg-Marquardt damping of the Gauss-Newton motion steps (relative to the diagonal)."""
+    gn_truncation: float = 0.3
+    """Point-to-plane residual (m) beyond which a pair is not a correspondence in the step."""
+    alpha_rule: str = "fixed"
+    """fixed | anneal | paper | official (see :mod:`sfl_core.labeller.optimize`)."""
+    initial_logit: float = -2.0
+    """Initial motion logit of grid anchors (P = 0.12)."""
+    seed_logit: float = 1.0
+    """Initial motion logit of residual seeds (P = 0.73)."""
+    early_stop_window: int = 40
+    """Stop when the loss improved by less than ``early_stop_tol`` (relative) over this window."""
+    early_stop_tol: float = 2e-4
+    """Relative improvement below which the optimisation stops."""
+
+    def __post_init__(self) -> None:
+        if self.motion_solver not in MOTION_SOLVERS:
+            raise ValueError(f"motion_solver must be 'gauss-newton' or 'adam', got {self.motion_solver!r}")
+        if self.alpha_rule not in ALPHA_RULES:
+            raise ValueError(f"alpha_rule must be one of {ALPHA_RULES}, got {self.alpha_rule!r}")
+        if self.iterations < 0 or self.nn_every < 1 or self.candidates_every < 1:
+            raise ValueError("iterations must be >= 0 and the refresh intervals >= 1")
+
+
+@dataclass(frozen=True)
+class KeepConfig:
+    """Which optimised boxes move their points."""
+
+    keep_threshold: float = 0.85
+    """Minimum motion probability P_M of a kept box."""
+    min_points: int = 50
+    """Minimum number of (full-resolution, non-ground) source points in a kept box (nuScenes: 20)."""
+    nms_iou: float = 0.15
+    """Bird's-eye-view IoU above which the less probable of two kept boxes is dropped."""
+    assign_margin: float = 0.1
+    """Kept boxes are grown by this (m) when assigning points, after tightening."""
+    ground_reach: float = 0.3
+    """Ground-labelled rows up to this far (m) below a kept box's bottom move with the box."""
+    tighten_margin: float = 0.3
+    """Candidate boxes are tightened over the points within this distance (m) of them."""
+    structure_extent: float = 15.0
+    """Connected pieces of the cloud larger than this (m, bird's-eye-view diagonal) are structure."""
+    max_structure_share: float = 0.5
+    """A box whose points are more than this share structure is not kept."""
+    complete_share: float = 0.3
+    """A connected piece of the cloud joins a kept box when this share of it lies in the box."""
+    vertical: Literal["ground", "surfaces", "none"] = "ground"
+    """How kept boxes get their rise relative to the ego motion after the ego polish: "ground"
+    (with the road's gradient, :func:`~sfl_core.labeller.flow.ground_rises`), "surfaces"
+    (fitted on their up-facing surfaces, :func:`~sfl_core.labeller.flow.vertical_offsets`) or
+    "none"."""
+    complete_eps: float = 0.4
+    """Neighbour distance (m) that connects full-resolution rows into pieces when completing boxes."""
+    complete_reach: float = 3.0
+    """How far (m) beyond a kept box its completion looks for rows."""
+    complete_length: float = 5.0
+    """A moving kept box shorter than this (m) along its motion takes the rows beyond its far end
+    (away from the sensor), within its band, up to this length (a car's), unless they hold a
+    face across the motion that its motion fits worse than the ego motion (see
+    :func:`~sfl_core.labeller.flow.complete_boxes`); 0 disables. Measured on synthetic seeds
+    0-9: vehicles found 32 -> 35 of 38; real pairs unchanged."""
+    complete_by_motion: bool = True
+    """A nearby piece also joins a kept box when the box's motion explains it clearly better than
+    the ego motion (see :func:`~sfl_core.labeller.flow.complete_boxes`)."""
+    max_size: tuple[float, float, float] = (12.0, 3.5, 4.5)
+    """A completed box may not exceed this (l, w, h) in metres (the size of a bus)."""
+    min_size: float = 0.3
+    """Tightened boxes keep at least this extent (m) on each axis."""
+    observe_step: float = 0.3
+    """Probe distance (m) of the observability test (see :func:`~sfl_core.labeller.flow.observed_motion`)."""
+    observe_rise: float = 1.5
+    """Summed distance rise (m over the box's sampled points) that makes a direction observable:
+    e.g. 15 points each fitting 0.1 m worse."""
+    observe_mean_rise: float = 0.05
+    """... or this mean rise per point (m)."""
+    observe_min_rows: int = 10
+    """The mean-rise criterion needs at least this many sampled points in the box (measured: 10
+    drops two false movers of 6 and 8 sampled points on the AV2 pair, no change elsewhere)."""
+    observe_hidden: bool = True
+    """The observability test charges the points a box's motion hides from the target's sensor
+    as the optimiser does (``OptimizeConfig.hidden_cost``)."""
+    observe_margins: tuple[float, ...] = (0.0, 0.3)
+    """The observability test runs once per margin (m), over the sampled points inside each box
+    grown by it, and a box keeps the longest observable motion found. The optimiser's boxes
+    shrink towards the points that show motion and can end 0.1-0.2 m off the face that holds the
+    rest (a car passing beside the ego, measured on synthetic seeds and the AV2 mover); a grown
+    box takes in other rows that dilute the mean rise of a small far car."""
+    observe_slack: float | None = 0.1
+    """Tangential slack (m) of the distance in the observability test; None = the optimiser's
+    (0.2). Shifting a car seen side-on along itself moves only its ends off the target, by the
+    step; a smaller slack lets more of that show (measured with a 0.3 m step: 0.2 puts the rise of
+    one such car 1 % above the threshold, 0.1 well above; 0 makes false movers on the AV2 pair)."""
+    min_observed_motion: float = 0.1
+    """A kept box must move at least this far (m, x-y, relative to the ego motion) along its
+    observable directions; boxes whose motion lies only along unobservable directions stay static."""
+
+    def __post_init__(self) -> None:
+        if self.vertical not in VERTICAL_MODES:
+            raise ValueError(f"vertical must be one of {VERTICAL_MODES}, got {self.vertical!r}")
 
 
 @dataclass(frozen=True)

@@ -18,40 +18,12 @@ The gradient optimiser refines the kept transform together with the boxes.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from ..ops.knn import NNIndex
 from ..ops.so3 import make_transform, settle_transform, yaw_rotation
+from .config import EgoInitConfig
 from .distance import plane_residual
-
-
-@dataclass(frozen=True)
-class EgoInitConfig:
-    """How the initial ego motion is found."""
-
-    score_truncation: float = 0.3
-    """tau (m): nearest-neighbour distances are capped at this in the candidate score."""
-    score_points: int = 1024
-    """Source points (deterministic subsample) used to score coarse candidates."""
-    search_forward: tuple[float, float, float] = (-2.0, 2.0, 0.5)
-    """Coarse search over forward translation (m): start, stop, step (0.1 s at up to 20 m/s)."""
-    search_lateral: tuple[float, float, float] = (-0.5, 0.5, 0.5)
-    """Coarse search over sideways translation (m): start, stop, step."""
-    search_yaw_deg: tuple[float, float, float] = (-3.0, 3.0, 1.5)
-    """Coarse search over yaw (degrees): start, stop, step."""
-    icp_distances: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1)
-    """Correspondence distances (m) of the ICP stages, coarse to fine."""
-    fine_from_coarse: bool = True
-    """When ICP from the best coarse candidate ends more than half a grid step away from it, also
-    refine the candidate without the widest ICP stage: when many points move together (a fifth
-    of the scene, measured on a synthetic pair), the widest stage lets them pull a good coarse
-    start (0.08 m off) to a wrong motion (0.4 m off); the score picks the better."""
-    icp_iterations: int = 30
-    """Iterations per ICP stage."""
-    normals_knn: int = 30
-    """Neighbours for the target normals used by point-to-plane ICP."""
 
 
 def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:

@@ -10,93 +10,14 @@ get NaN flow. Because every motion is rigid the flow is defined for all rows, no
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Callable, Literal
+from typing import Callable
 
 import numpy as np
 
 from ..ops.boxes import PointTree, bev_nms, box_point_pairs, points_in_boxes, tighten_boxes
 from ..ops.so3 import make_transform, yaw_rotation
+from .config import KeepConfig
 from .distance import facing_cosine
-
-
-VERTICAL_MODES = ("ground", "surfaces", "none")
-
-
-@dataclass(frozen=True)
-class KeepConfig:
-    """Which optimised boxes move their points."""
-
-    keep_threshold: float = 0.85
-    """Minimum motion probability P_M of a kept box."""
-    min_points: int = 50
-    """Minimum number of (full-resolution, non-ground) source points in a kept box (nuScenes: 20)."""
-    nms_iou: float = 0.15
-    """Bird's-eye-view IoU above which the less probable of two kept boxes is dropped."""
-    assign_margin: float = 0.1
-    """Kept boxes are grown by this (m) when assigning points, after tightening."""
-    ground_reach: float = 0.3
-    """Ground-labelled rows up to this far (m) below a kept box's bottom move with the box."""
-    tighten_margin: float = 0.3
-    """Candidate boxes are tightened over the points within this distance (m) of them."""
-    structure_extent: float = 15.0
-    """Connected pieces of the cloud larger than this (m, bird's-eye-view diagonal) are structure."""
-    max_structure_share: float = 0.5
-    """A box whose points are more than this share structure is not kept."""
-    complete_share: float = 0.3
-    """A connected piece of the cloud joins a kept box when this share of it lies in the box."""
-    vertical: Literal["ground", "surfaces", "none"] = "ground"
-    """How kept boxes get their rise relative to the ego motion after the ego polish: "ground"
-    (with the road's gradient, :func:`ground_rises`), "surfaces" (fitted on their up-facing
-    surfaces, :func:`vertical_offsets`) or "none"."""
-    complete_eps: float = 0.4
-    """Neighbour distance (m) that connects full-resolution rows into pieces when completing boxes."""
-    complete_reach: float = 3.0
-    """How far (m) beyond a kept box its completion looks for rows."""
-    complete_length: float = 5.0
-    """A moving kept box shorter than this (m) along its motion takes the rows beyond its far end
-    (away from the sensor), within its band, up to this length (a car's), unless they hold a
-    face across the motion that its motion fits worse than the ego motion (see
-    :func:`complete_boxes`); 0 disables. Measured on synthetic seeds 0-9: vehicles found 32 -> 35
-    of 38; real pairs unchanged."""
-    complete_by_motion: bool = True
-    """A nearby piece also joins a kept box when the box's motion explains it clearly better than
-    the ego motion (see :func:`complete_boxes`)."""
-    max_size: tuple[float, float, float] = (12.0, 3.5, 4.5)
-    """A completed box may not exceed this (l, w, h) in metres (the size of a bus)."""
-    min_size: float = 0.3
-    """Tightened boxes keep at least this extent (m) on each axis."""
-    observe_step: float = 0.3
-    """Probe distance (m) of the observability test (see :func:`observed_motion`)."""
-    observe_rise: float = 1.5
-    """Summed distance rise (m over the box's sampled points) that makes a direction observable:
-    e.g. 15 points each fitting 0.1 m worse."""
-    observe_mean_rise: float = 0.05
-    """... or this mean rise per point (m)."""
-    observe_min_rows: int = 10
-    """The mean-rise criterion needs at least this many sampled points in the box (measured: 10
-    drops two false movers of 6 and 8 sampled points on the AV2 pair, no change elsewhere)."""
-    observe_hidden: bool = True
-    """The observability test charges the points a box's motion hides from the target's sensor
-    as the optimiser does (``OptimizeConfig.hidden_cost``)."""
-    observe_margins: tuple[float, ...] = (0.0, 0.3)
-    """The observability test runs once per margin (m), over the sampled points inside each box
-    grown by it, and a box keeps the longest observable motion found. The optimiser's boxes
-    shrink towards the points that show motion and can end 0.1-0.2 m off the face that holds the
-    rest (a car passing beside the ego, measured on synthetic seeds and the AV2 mover); a grown
-    box takes in other rows that dilute the mean rise of a small far car."""
-    observe_slack: float | None = 0.1
-    """Tangential slack (m) of the distance in the observability test; None = the optimiser's
-    (0.2). Shifting a car seen side-on along itself moves only its ends off the target, by the
-    step; a smaller slack lets more of that show (measured with a 0.3 m step: 0.2 puts the rise of
-    one such car 1 % above the threshold, 0.1 well above; 0 makes false movers on the AV2 pair)."""
-    min_observed_motion: float = 0.1
-    """A kept box must move at least this far (m, x-y, relative to the ego motion) along its
-    observable directions; boxes whose motion lies only along unobservable directions stay static."""
-
-    def __post_init__(self) -> None:
-        if self.vertical not in VERTICAL_MODES:
-            raise ValueError(f"vertical must be one of {VERTICAL_MODES}, got {self.vertical!r}")
 
 
 def box_transforms(ego_T: np.ndarray, boxes: np.ndarray, motion: np.ndarray) -> np.ndarray:
