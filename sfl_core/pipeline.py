@@ -17,9 +17,9 @@ from typing import Any, Callable
 import numpy as np
 
 from .labeller.anchors import grid_anchors, residual_seeds, segments
-from .labeller.config import LabellerConfig, PolishConfig, resolve_labeller_config
+from .labeller.config import LabellerConfig, resolve_labeller_config
 from .labeller.distance import hidden_from_sensor, plane_residual, vertical_fov
-from .labeller.ego import estimate_ego
+from .labeller.ego import estimate_ego, off_plane_part, polish_ego
 from .labeller.fit import MotionFit
 from .labeller.flow import (
     assign_points, box_transforms, complete_boxes, observed_motion, rigid_flow, select_boxes, structure_share,
@@ -28,7 +28,6 @@ from .labeller.flow import (
 from .labeller.optimize import optimize_motion
 from .ops.boxes import PointTree, bev_iou
 from .ops.knn import NNIndex
-from .ops.so3 import settle_transform, yaw_rotation
 from .preprocess.pipeline import PreparedPair, preprocess
 from .types import ScanPair
 
@@ -54,51 +53,6 @@ def _ground_height(pair: ScanPair, prepared: PreparedPair) -> float:
     if len(prepared.pc1):
         return float(np.percentile(prepared.pc1[:, 2], 2))
     return 0.0
-
-
-def off_plane_part(delta: np.ndarray) -> np.ndarray:
-    """The part of a near-identity rigid transform ``delta (4,4)`` that is not a planar motion:
-    its rotation with the yaw taken out (roll and pitch) and its z translation, ``(4,4)``."""
-    out = np.eye(4)
-    yaw = float(np.arctan2(delta[1, 0], delta[0, 0]))
-    out[:3, :3] = yaw_rotation(-yaw) @ delta[:3, :3]
-    out[2, 3] = delta[2, 3]
-    return out
-
-
-def polish_ego(
-    ego_T: np.ndarray, pair: ScanPair, static1: np.ndarray, config: PolishConfig, *, ground2: np.ndarray
-) -> tuple[np.ndarray, dict]:
-    """Robust point-to-plane ICP of the static source rows onto the target, from ``ego_T``.
-
-    static1: (N,) bool rows of pc1 to use; ground2: (M,) bool fitted ground of pc2 (target rows
-    are restricted the same way: ground kept when ``config.with_ground``).
-    """
-    import open3d as o3d
-
-    def cloud(points, mask):
-        p = points[mask].astype(np.float64)
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
-        return pc.voxel_down_sample(config.voxel)
-
-    lim = config.crop_limit
-    in2 = pair.valid2 & (np.abs(pair.pc2[:, 0]) < lim) & (np.abs(pair.pc2[:, 1]) < lim)
-    if not config.with_ground:
-        in2 &= ~ground2
-    src, tgt = cloud(pair.pc1, static1), cloud(pair.pc2, in2)
-    if len(src.points) < 50 or len(tgt.points) < 50:
-        return ego_T, {"skipped": "too few static points"}
-    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
-    reg = o3d.pipelines.registration
-    T = ego_T.copy()
-    for dist in config.distances:
-        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
-        res = reg.registration_icp(src, tgt, dist, T, est, reg.ICPConvergenceCriteria(
-            relative_fitness=config.tolerance, relative_rmse=config.tolerance, max_iteration=config.iterations))
-        T = np.array(res.transformation)
-    T = settle_transform(T)
-    delta = np.linalg.inv(ego_T) @ T
-    return T, {"fitness": float(res.fitness), "shift_m": float(np.linalg.norm(delta[:3, 3]))}
 
 
 def estimate(

@@ -8,9 +8,9 @@ import pytest
 from scipy.spatial import cKDTree
 
 from sfl_core.labeller.distance import plane_residual
+from sfl_core.labeller.ego import off_plane_part
 from sfl_core.labeller.flow import _faces_across, assign_points, complete_boxes, ground_rises, vertical_offsets
 from sfl_core.ops import NNIndex, make_transform, so3_exp, yaw_rotation
-from sfl_core.pipeline import off_plane_part
 from sfl_core.preprocess import estimate_normals
 
 

@@ -7,7 +7,7 @@ presets or reading a stored fit's config needs neither torch nor open3d. The ste
 - :class:`AnchorConfig`: :mod:`sfl_core.labeller.anchors`;
 - :class:`OptimizeConfig`: :func:`sfl_core.labeller.optimize.optimize_motion`;
 - :class:`KeepConfig`: :mod:`sfl_core.labeller.flow`;
-- :class:`PolishConfig`: :func:`sfl_core.pipeline.polish_ego`.
+- :class:`PolishConfig`: :func:`sfl_core.labeller.ego.polish_ego`.
 """
 
 from __future__ import annotations

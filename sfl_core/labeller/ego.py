@@ -1,4 +1,8 @@
-"""Robust initial ego motion: several hypotheses, each refined, the best kept by a robust score.
+"""The ego motion: its robust initial estimate (:func:`estimate_ego`) and its final polish on the
+rows the fit calls static (:func:`polish_ego`, with :func:`off_plane_part`, the share of the
+polish the kept boxes take).
+
+The initial estimate keeps the best of several hypotheses, each refined, by a robust score.
 
 Plain ICP from the identity is not safe: on an already ego-compensated pair it drifts off the
 identity, pulled by moving objects, and on scenes where many points move it locks onto them. So
@@ -13,7 +17,9 @@ nothing) and keeps the best of:
 - robust point-to-plane ICP (open3d, Tukey kernel) with shrinking correspondence distances,
   started from the best coarse hypothesis and from the identity.
 
-The gradient optimiser refines the kept transform together with the boxes.
+The gradient optimiser refines the kept transform together with the boxes. Once the boxes are
+decided, the polish runs a robust point-to-plane ICP of the static rows (ground included by
+default: it pins down height, roll and pitch) from the optimised transform.
 """
 
 from __future__ import annotations
@@ -22,7 +28,8 @@ import numpy as np
 
 from ..ops.knn import NNIndex
 from ..ops.so3 import make_transform, settle_transform, yaw_rotation
-from .config import EgoInitConfig
+from ..types import ScanPair
+from .config import EgoInitConfig, PolishConfig
 from .distance import plane_residual
 
 
@@ -140,3 +147,51 @@ def estimate_ego(
             best_name, best_T, best_score = name, T, s
     report["chosen"] = best_name
     return settle_transform(best_T), report
+
+
+def off_plane_part(delta: np.ndarray) -> np.ndarray:
+    """The part of a near-identity rigid transform ``delta (4,4)`` that is not a planar motion:
+    its rotation with the yaw taken out (roll and pitch) and its z translation, ``(4,4)``."""
+    out = np.eye(4)
+    yaw = float(np.arctan2(delta[1, 0], delta[0, 0]))
+    out[:3, :3] = yaw_rotation(-yaw) @ delta[:3, :3]
+    out[2, 3] = delta[2, 3]
+    return out
+
+
+def polish_ego(
+    ego_T: np.ndarray, pair: ScanPair, static1: np.ndarray, config: PolishConfig, *, ground2: np.ndarray
+) -> tuple[np.ndarray, dict]:
+    """Robust point-to-plane ICP of the static source rows onto the target, from ``ego_T``.
+
+    ego_T: (4,4) source -> target. pair: the two scans, every row of their files, sensor frame,
+    z up. static1: (N,) bool rows of pc1 to use; ground2: (M,) bool fitted ground of pc2 (target
+    rows are restricted the same way: ground kept when ``config.with_ground``). Returns the
+    polished ``(4,4)`` float64 transform and a report (ICP fitness and the shift in metres, or
+    why it was skipped).
+    """
+    import open3d as o3d
+
+    def cloud(points, mask):
+        p = points[mask].astype(np.float64)
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+        return pc.voxel_down_sample(config.voxel)
+
+    lim = config.crop_limit
+    in2 = pair.valid2 & (np.abs(pair.pc2[:, 0]) < lim) & (np.abs(pair.pc2[:, 1]) < lim)
+    if not config.with_ground:
+        in2 &= ~ground2
+    src, tgt = cloud(pair.pc1, static1), cloud(pair.pc2, in2)
+    if len(src.points) < 50 or len(tgt.points) < 50:
+        return ego_T, {"skipped": "too few static points"}
+    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+    reg = o3d.pipelines.registration
+    T = ego_T.copy()
+    for dist in config.distances:
+        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
+        res = reg.registration_icp(src, tgt, dist, T, est, reg.ICPConvergenceCriteria(
+            relative_fitness=config.tolerance, relative_rmse=config.tolerance, max_iteration=config.iterations))
+        T = np.array(res.transformation)
+    T = settle_transform(T)
+    delta = np.linalg.inv(ego_T) @ T
+    return T, {"fitness": float(res.fitness), "shift_m": float(np.linalg.norm(delta[:3, 3]))}
