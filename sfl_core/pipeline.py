@@ -1,7 +1,13 @@
 """The one place that knows the order of the labelling steps.
 
-    pair -> preprocess -> initial ego -> anchors (+ residual seeds) -> optimise
-         -> keep boxes -> assign every row -> polish ego on static rows -> MotionFit
+    pair -> preprocess                          sfl_core.preprocess
+         -> initial ego                         labeller.ego.estimate_ego
+         -> anchors (+ residual seeds)          labeller.anchors
+         -> optimise                            labeller.optimize.optimize_motion
+         -> keep boxes, assign every row        labeller.keep.keep_boxes
+         -> polish ego on static rows           labeller.ego.polish_ego
+         -> boxes' vertical rise, rigid flow    labeller.flow
+         -> MotionFit
 
 ``estimate(pair, config)`` runs them for one pair and returns a :class:`MotionFit` whose flow is
 defined for every row of the source file.
@@ -21,12 +27,10 @@ from .labeller.config import LabellerConfig, resolve_labeller_config
 from .labeller.distance import hidden_from_sensor, plane_residual, vertical_fov
 from .labeller.ego import estimate_ego, off_plane_part, polish_ego
 from .labeller.fit import MotionFit
-from .labeller.flow import (
-    assign_points, box_transforms, complete_boxes, observed_motion, rigid_flow, select_boxes, structure_share,
-    ground_rises, vertical_offsets,
-)
+from .labeller.flow import ground_rises, rigid_flow, vertical_offsets
+from .labeller.keep import keep_boxes
 from .labeller.optimize import optimize_motion
-from .ops.boxes import PointTree, bev_iou
+from .ops.boxes import bev_iou
 from .ops.knn import NNIndex
 from .preprocess.pipeline import PreparedPair, preprocess
 from .types import ScanPair
@@ -126,52 +130,20 @@ def estimate(
     lim = cfg.polish.crop_limit
     finite = pair.valid1 & np.isfinite(pair.pc1).all(axis=1)
     inside = finite & (np.abs(pair.pc1[:, 0]) < lim) & (np.abs(pair.pc1[:, 1]) < lim)
-    nonground = pair.pc1[inside & ~ground1]
-    box_T0 = box_transforms(res.ego_T, res.boxes, res.motion)
     cost = partial(plane_residual, index=index, tgt_normals=prep.normals2, mix=cfg.optimize.point_to_point,
                    tau=cfg.optimize.truncation, slack=cfg.optimize.tangential_slack)
-    probe_cost = cost if cfg.keep.observe_slack is None else partial(cost, slack=cfg.keep.observe_slack)
-    hidden = None if cfg.optimize.hidden_cost is None or not cfg.keep.observe_hidden else partial(
+    hidden = None if cfg.optimize.hidden_cost is None else partial(
         hidden_from_sensor, sensor=cfg.preprocess.sensor_origin, fov=fov,
         min_cos=cfg.optimize.hidden_cos, drop=cfg.optimize.hidden_drop)
-    # Once per margin; each box keeps the longest observable motion any of them finds.
-    observed = np.zeros((len(res.boxes), 2))
-    for margin in cfg.keep.observe_margins:
-        seen = observed_motion(prep.pc1, prep.normals1, res.boxes, box_T0, res.ego_T, probe_cost,
-                               step=cfg.keep.observe_step, min_rise=cfg.keep.observe_rise,
-                               min_mean_rise=cfg.keep.observe_mean_rise, min_rows=cfg.keep.observe_min_rows,
-                               hidden=hidden, hidden_cost=cfg.optimize.hidden_cost or 0.0,
-                               sensor=cfg.preprocess.sensor_origin, margin=margin)
-        longer = np.linalg.norm(seen, axis=1) > np.linalg.norm(observed, axis=1)
-        observed[longer] = seen[longer]
-    structure = structure_share(prep.pc1, seg, res.boxes, max_extent=cfg.keep.structure_extent)
-    nonground_tree = PointTree(nonground)  # shared by the box queries on these rows
-    kept, tight, counts = select_boxes(nonground_tree, res.boxes, res.motion_prob, cfg.keep, observed=observed,
-                                       structure=structure)
-    motion = res.motion.copy()
-    motion[:, 1:3] = observed
-    # A moving box's length lies along its motion (source frame: undo the ego rotation).
-    speed = np.linalg.norm(observed, axis=1)
-    ego_yaw = float(np.arctan2(res.ego_T[1, 0], res.ego_T[0, 0]))
-    headings = np.where(speed >= cfg.keep.min_observed_motion,
-                        np.arctan2(observed[:, 1], observed[:, 0]) - ego_yaw, np.nan)
-    box_T = box_transforms(res.ego_T, res.boxes, motion)
-    grown = complete_boxes(nonground, res.boxes, kept, eps=cfg.keep.complete_eps, headings=headings,
-                           min_share=cfg.keep.complete_share, max_size=cfg.keep.max_size,
-                           reach=cfg.keep.complete_reach, box_T=box_T,
-                           ego_T=res.ego_T, cost=cost if cfg.keep.complete_by_motion else None,
-                           extend_length=cfg.keep.complete_length,
-                           sensor_xy=tuple(cfg.preprocess.sensor_origin[:2]))
-    if kept.any():
-        _, retight, _ = select_boxes(nonground_tree, grown, res.motion_prob, cfg.keep, observed=observed,
-                                     structure=structure, only=kept)
-        tight[kept] = retight[kept]
-    point_box = assign_points(pair.pc1, finite, ground1, tight, kept, margin=cfg.keep.assign_margin,
-                              ground_reach=cfg.keep.ground_reach, box_T=box_T, cost=cost)
+    chosen = keep_boxes(res, cfg.keep, points=pair.pc1, finite=finite, ground=ground1, crop=inside,
+                        sample=prep.pc1, sample_normals=prep.normals1, segments=seg, cost=cost, hidden=hidden,
+                        hidden_cost=cfg.optimize.hidden_cost or 0.0, sensor=cfg.preprocess.sensor_origin)
+    kept, tight, counts, point_box = chosen.kept, chosen.boxes, chosen.counts, chosen.point_box
     timings["boxes_to_flow"] = time.perf_counter() - t
 
     t = time.perf_counter()
     ego_T = res.ego_T
+    box_T = chosen.box_T.copy()  # the rises below are added in place
     polish_report: dict = {}
     if cfg.polish.enabled:
         static = inside & (point_box < 0)

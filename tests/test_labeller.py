@@ -227,6 +227,18 @@ def test_configs_and_presets_import_without_torch(code):
     assert result.returncode == 0, result.stderr
 
 
+def test_config_stored_before_the_completion_settings_still_reads():
+    from sfl_core.labeller.config import LABELLER_PRESETS, LabellerConfig
+
+    stored = LABELLER_PRESETS["nuscenes"].to_dict()
+    for key in ("complete_margin", "complete_min_points", "complete_min_gain", "complete_max_probe",
+                "complete_band", "complete_face_share", "complete_extend_tolerance"):
+        del stored["keep"][key]
+    assert LabellerConfig.from_dict(stored) == LABELLER_PRESETS["nuscenes"]
+    with pytest.raises(ValueError, match="KeepConfig"):
+        LabellerConfig.from_dict({"keep": {"complete_sideways": 1.0}})
+
+
 def test_optimize_config_rejects_bad_switches():
     from sfl_core.labeller.config import OptimizeConfig
 

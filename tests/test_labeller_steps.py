@@ -3,13 +3,17 @@ offsets and the off-plane part of the ego polish."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from sfl_core.labeller.config import KeepConfig
 from sfl_core.labeller.distance import plane_residual
 from sfl_core.labeller.ego import off_plane_part
-from sfl_core.labeller.flow import _faces_across, assign_points, complete_boxes, ground_rises, vertical_offsets
+from sfl_core.labeller.flow import ground_rises, vertical_offsets
+from sfl_core.labeller.keep import _faces_across, assign_points, complete_boxes
 from sfl_core.ops import NNIndex, make_transform, so3_exp, yaw_rotation
 from sfl_core.preprocess import estimate_normals
 
@@ -65,17 +69,17 @@ def test_completion_joins_the_far_half_that_moves_with_the_box_but_not_a_static_
         return plane_residual(p, index, nrm, mix=0.01, tau=0.5)
 
     kept = np.array([True])
-    plain = complete_boxes(src, box, kept, eps=0.3, min_share=0.3, max_size=(12, 3.5, 4.5))
+    cfg = dataclasses.replace(KeepConfig(), complete_eps=0.3, complete_share=0.3, max_size=(12, 3.5, 4.5),
+                              complete_length=0.0)
+    plain = complete_boxes(src, box, kept, cfg)
     assert plain[0, 3] < 2.5  # the far half is a separate piece lying outside the box
-    grown = complete_boxes(src, box, kept, eps=0.3, min_share=0.3, max_size=(12, 3.5, 4.5),
-                           box_T=box_T, ego_T=ego, cost=cost)
+    grown = complete_boxes(src, box, kept, cfg, box_T=box_T, ego_T=ego, cost=cost)
     assert 4.3 < grown[0, 3] < 4.8  # the whole car
     lo = grown[0, 0] - grown[0, 3] / 2
     hi = grown[0, 0] + grown[0, 3] / 2
     assert lo < 10.05 and 14.4 < hi < 15.5  # but not the post at 15.7
     # A box that is not kept is left alone.
-    np.testing.assert_array_equal(complete_boxes(src, box, np.array([False]), eps=0.3, min_share=0.3,
-                                                 max_size=(12, 3.5, 4.5)), box)
+    np.testing.assert_array_equal(complete_boxes(src, box, np.array([False]), cfg), box)
 
 
 def end_on_car(x0: float, shift: float = 0.0, length: float = 4.6) -> np.ndarray:
@@ -111,15 +115,17 @@ def _scene(with_wall: bool):
 @pytest.mark.parametrize("with_wall", [False, True])
 def test_completion_takes_the_sides_beyond_the_far_end_unless_a_face_there_contradicts_the_motion(with_wall):
     src, box, cost = _scene(with_wall)
-    kw = dict(eps=0.3, min_share=0.3, max_size=(12, 3.5, 4.5), reach=4.5, box_T=make_transform(np.eye(3), [1.0, 0, 0])[None],
-              ego_T=np.eye(4), cost=cost)
+    cfg = dataclasses.replace(KeepConfig(), complete_eps=0.3, complete_share=0.3, max_size=(12, 3.5, 4.5),
+                              complete_reach=4.5, complete_length=0.0)
+    extending = dataclasses.replace(cfg, complete_length=5.0)
+    kw = dict(box_T=make_transform(np.eye(3), [1.0, 0, 0])[None], ego_T=np.eye(4), cost=cost)
     kept = np.array([True])
     # Beyond the first column (which the moved rear face uncovers), the side columns and roof
     # rings fit the target as well or better unmoved, so neither the pieces nor the motion test
     # claim them.
-    plain = complete_boxes(src, box, kept, **kw)
+    plain = complete_boxes(src, box, kept, cfg, **kw)
     assert plain[0, 3] < 0.8
-    grown = complete_boxes(src, box, kept, headings=np.array([0.0]), extend_length=5.0, **kw)
+    grown = complete_boxes(src, box, kept, extending, headings=np.array([0.0]), **kw)
     if with_wall:
         np.testing.assert_allclose(grown, plain)  # the board does not move with the car: nothing joins
     else:
@@ -127,8 +133,8 @@ def test_completion_takes_the_sides_beyond_the_far_end_unless_a_face_there_contr
         assert lo == pytest.approx(10.0, abs=0.01) and hi == pytest.approx(14.1, abs=0.01)  # the last column
         assert grown[0, 4] == pytest.approx(1.8, abs=0.01)
     # Without a heading (a static box) or with extension off, nothing is extended.
-    np.testing.assert_allclose(complete_boxes(src, box, kept, extend_length=5.0, **kw), plain)
-    np.testing.assert_allclose(complete_boxes(src, box, kept, headings=np.array([0.0]), **kw), plain)
+    np.testing.assert_allclose(complete_boxes(src, box, kept, extending, **kw), plain)
+    np.testing.assert_allclose(complete_boxes(src, box, kept, cfg, headings=np.array([0.0]), **kw), plain)
 
 
 def test_faces_across_finds_planar_faces_along_a_direction_not_scan_lines():
@@ -306,8 +312,7 @@ def test_vertical_fov_is_the_lowest_elevation_per_sector():
 
 
 def test_retightening_the_kept_boxes_does_not_let_the_others_compete_again():
-    from sfl_core.labeller.config import KeepConfig
-    from sfl_core.labeller.flow import select_boxes
+    from sfl_core.labeller.keep import select_boxes
 
     rng = np.random.default_rng(5)
     car = np.c_[rng.uniform(-2.2, 2.2, 3000), rng.uniform(-1.0, 1.0, 3000), rng.uniform(-1.5, 0.0, 3000)]
@@ -324,7 +329,7 @@ def test_retightening_the_kept_boxes_does_not_let_the_others_compete_again():
 
 
 def test_observability_margin_reaches_a_face_just_outside_the_box():
-    from sfl_core.labeller.flow import observed_motion
+    from sfl_core.labeller.keep import observed_motion
 
     zz, yy = np.meshgrid(np.linspace(-1.5, -0.2, 12), np.linspace(-0.9, 0.9, 15))
     face = np.c_[np.full(zz.size, 10.0), yy.ravel(), zz.ravel()]

@@ -1,5 +1,7 @@
-"""The auto-labeller (paper section 3.2): initial ego motion, anchors, the joint optimisation, and
-the step from optimised boxes to a rigid flow for every row.
+"""The auto-labeller (paper section 3.2), one module per step: the ego motion (``ego``: initial
+estimate and final polish), ``anchors``, the joint optimisation (``optimize``), which boxes are
+kept and which rows they take (``keep``), and the rigid flow for every row (``flow``); their
+settings are in ``config``, the result and its file in ``fit``.
 
 Importing this package does not import torch; :func:`sfl_core.labeller.optimize.optimize_motion`
 and :func:`sfl_core.pipeline.estimate` do when called.

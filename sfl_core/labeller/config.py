@@ -6,7 +6,8 @@ presets or reading a stored fit's config needs neither torch nor open3d. The ste
 - :class:`EgoInitConfig`: :func:`sfl_core.labeller.ego.estimate_ego`;
 - :class:`AnchorConfig`: :mod:`sfl_core.labeller.anchors`;
 - :class:`OptimizeConfig`: :func:`sfl_core.labeller.optimize.optimize_motion`;
-- :class:`KeepConfig`: :mod:`sfl_core.labeller.flow`;
+- :class:`KeepConfig`: :func:`sfl_core.labeller.keep.keep_boxes` and the vertical rise of
+  :mod:`sfl_core.labeller.flow`;
 - :class:`PolishConfig`: :func:`sfl_core.labeller.ego.polish_ego`.
 """
 
@@ -233,17 +234,37 @@ class KeepConfig:
     """A moving kept box shorter than this (m) along its motion takes the rows beyond its far end
     (away from the sensor), within its band, up to this length (a car's), unless they hold a
     face across the motion that its motion fits worse than the ego motion (see
-    :func:`~sfl_core.labeller.flow.complete_boxes`); 0 disables. Measured on synthetic seeds
+    :func:`~sfl_core.labeller.keep.complete_boxes`); 0 disables. Measured on synthetic seeds
     0-9: vehicles found 32 -> 35 of 38; real pairs unchanged."""
     complete_by_motion: bool = True
     """A nearby piece also joins a kept box when the box's motion explains it clearly better than
-    the ego motion (see :func:`~sfl_core.labeller.flow.complete_boxes`)."""
+    the ego motion (see :func:`~sfl_core.labeller.keep.complete_boxes`). Both tests of the
+    distance to the target hang on this: off, ``complete_length`` takes no rows either."""
+    complete_margin: float = 0.3
+    """A piece's rows count as inside a kept box when they lie inside it grown by this (m)."""
+    complete_min_points: int = 3
+    """DBSCAN's minimum neighbours of a piece's core rows; also the fewest rows near a box (or
+    beyond its far end) that completion looks at."""
+    complete_min_gain: float = 0.05
+    """A piece outside a kept box joins it by motion when its mean distance to the target under
+    the box's motion is at least this (m) below that under the ego motion."""
+    complete_max_probe: int = 128
+    """At most this many rows of a piece (or of the faces beyond a far end) are scored with the
+    distance to the target (a deterministic random subset)."""
+    complete_band: float = 0.2
+    """The rows beyond a short moving box's far end (``complete_length``) are taken within this
+    (m) of its width and height."""
+    complete_face_share: float = 0.2
+    """When at least this share of the rows beyond a far end lie on faces across the motion ..."""
+    complete_extend_tolerance: float = 0.02
+    """... they join only if the box's motion fits those faces no worse than this (m) beyond the
+    ego motion."""
     max_size: tuple[float, float, float] = (12.0, 3.5, 4.5)
     """A completed box may not exceed this (l, w, h) in metres (the size of a bus)."""
     min_size: float = 0.3
     """Tightened boxes keep at least this extent (m) on each axis."""
     observe_step: float = 0.3
-    """Probe distance (m) of the observability test (see :func:`~sfl_core.labeller.flow.observed_motion`)."""
+    """Probe distance (m) of the observability test (see :func:`~sfl_core.labeller.keep.observed_motion`)."""
     observe_rise: float = 1.5
     """Summed distance rise (m over the box's sampled points) that makes a direction observable:
     e.g. 15 points each fitting 0.1 m worse."""
