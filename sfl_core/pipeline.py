@@ -74,6 +74,8 @@ def estimate(
     on_step: optional observer, called every ``step_every`` optimiser iterations with the current
     boxes, motion probabilities, ego transform and ego-warped sample (see ``optimize_motion``).
     prepared: reuse an existing preprocessing of this pair (skips that step).
+    The fit's ``ground1`` is the preprocessing's ground mask of the source, (N,) bool over every
+    row of ``pair.pc1``, so callers need not preprocess the pair again to read it.
     """
     cfg = resolve_labeller_config(config)
     timings: dict[str, float] = {}
@@ -172,7 +174,7 @@ def estimate(
 
     return MotionFit(
         ego_T=ego_T, boxes=tight[keep], box_T=box_T[keep], motion_prob=res.motion_prob[keep], kept=kept[keep],
-        box_points=counts[keep].astype(np.int64), point_box=point_box, flow=flow,
+        box_points=counts[keep].astype(np.int64), point_box=point_box, flow=flow, ground1=ground1,
         loss_history=res.loss_history, timings=timings, config=json.loads(json.dumps(cfg.to_dict())),
         info={
             "pair": pair.name, "n_grid_anchors": n_grid, "n_seeds": n_seeds, "n_empty_dropped": int((~keep).sum()),

@@ -458,5 +458,5 @@ def test_labels_of_a_real_fit(shared_data):
             d0, d1 = pdist(lab.pc1[rows].astype(np.float64)), pdist(lab.pc2[rows].astype(np.float64))
             np.testing.assert_allclose(d1, d0, atol=1e-4)
         sub = np.flatnonzero(lab.valid)[::50]
-        sub_fit = replace(fit, point_box=fit.point_box[sub], flow=fit.flow[sub])
+        sub_fit = replace(fit, point_box=fit.point_box[sub], flow=fit.flow[sub], ground1=fit.ground1[sub])
         np.testing.assert_allclose(lab.pc2[sub], oracle_label(pair.pc1[sub], sub_fit, aug), atol=2e-4)

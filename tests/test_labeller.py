@@ -47,6 +47,30 @@ def test_fit_file_round_trip_and_version(tmp_path, tiny_fit):
         load_fit(garbage)
 
 
+def test_fit_carries_the_labellers_ground_mask_and_files_keep_it_when_present(tmp_path, tiny, tiny_fit):
+    from sfl_core.labeller.config import LABELLER_PRESETS
+    from sfl_core.preprocess import preprocess
+
+    want = preprocess(tiny.pair, LABELLER_PRESETS["fast"].preprocess).ground1
+    assert tiny_fit.ground1 is not None and tiny_fit.ground1.dtype == np.bool_
+    np.testing.assert_array_equal(tiny_fit.ground1, want)
+    assert tiny_fit.ground1.any() and not tiny_fit.ground1.all()
+    back = load_fit(save_fit(tmp_path / "with.npz", tiny_fit))
+    np.testing.assert_array_equal(back.ground1, tiny_fit.ground1)
+    # Fits without it (older files, fits made elsewhere) still save and load.
+    without = dataclasses.replace(tiny_fit, ground1=None)
+    path = save_fit(tmp_path / "without.npz", without)
+    with np.load(path) as z:
+        assert "ground1" not in z.files
+    back = load_fit(path)
+    assert back.ground1 is None
+    np.testing.assert_array_equal(back.flow, tiny_fit.flow)
+    with pytest.raises(ValueError, match="ground1"):
+        dataclasses.replace(tiny_fit, ground1=tiny_fit.ground1[:-1])
+    with pytest.raises(ValueError, match="ground1"):
+        dataclasses.replace(tiny_fit, ground1=tiny_fit.ground1.astype(np.uint8))
+
+
 def test_fit_rejects_inconsistent_arrays(tiny_fit):
     with pytest.raises(ValueError, match="point_box"):
         dataclasses.replace(tiny_fit, point_box=tiny_fit.point_box[:-1])

@@ -12,10 +12,13 @@ Conventions (column vectors, metres, source frame, see the README):
 - ``point_box (N,)`` is, for every row of the source file, the kept box that moves it (-1 = ego
   only); ``flow (N,3)`` float32 row-aligned with the source file (NaN for non-finite rows);
   ``dynamic (N,)`` = ``point_box >= 0``.
+- ``ground1 (N,)`` bool, optional: the source rows the labeller took as ground (its own ground
+  fit, over every row of the source file); None for fits made elsewhere or stored without it.
 
 File format: one ``.npz`` holding the arrays plus a JSON string ``meta`` (format version, config,
 loss history, timings); :func:`save_fit` writes the config again as a ``.json`` file beside it for
-people to read. Loading checks the version.
+people to read. Loading checks the version. ``ground1`` is stored as the array ``ground1`` when the
+fit has it; files without it load with ``ground1=None`` (same format version: the array is optional).
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ class MotionFit:
     timings: dict[str, float] = field(default_factory=dict)
     config: dict[str, Any] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
+    ground1: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         K = self.boxes.shape[0] if self.boxes.ndim == 2 else -1
@@ -61,6 +65,8 @@ class MotionFit:
             raise ValueError(f"flow must be (N, 3) float32, got {self.flow.shape} {self.flow.dtype}")
         if self.point_box.shape != (n,):
             raise ValueError(f"point_box must have shape ({n},), got {self.point_box.shape}")
+        if self.ground1 is not None and (self.ground1.shape != (n,) or self.ground1.dtype != np.bool_):
+            raise ValueError(f"ground1 must be ({n},) bool, got {self.ground1.shape} {self.ground1.dtype}")
         if self.kept.dtype != np.bool_:
             raise ValueError("kept must be bool")
         if n and self.point_box.max(initial=-1) >= K:
@@ -93,10 +99,11 @@ def save_fit(path: str | Path, fit: MotionFit) -> Path:
         "format": "sfl.MotionFit", "version": FIT_FORMAT_VERSION,
         "timings": fit.timings, "config": fit.config, "info": fit.info,
     }
+    optional = {} if fit.ground1 is None else {"ground1": fit.ground1}
     np.savez_compressed(
         path, ego_T=fit.ego_T, boxes=fit.boxes, box_T=fit.box_T, motion_prob=fit.motion_prob,
         kept=fit.kept, box_points=fit.box_points, point_box=fit.point_box, flow=fit.flow,
-        dynamic=fit.dynamic, loss_history=fit.loss_history, meta=np.array(json.dumps(meta)),
+        dynamic=fit.dynamic, loss_history=fit.loss_history, meta=np.array(json.dumps(meta)), **optional,
     )
     path.with_suffix(".json").write_text(json.dumps(fit.config, indent=2, sort_keys=True))
     return path
