@@ -11,10 +11,14 @@ import json
 import os
 import signal
 import sys
+from contextlib import contextmanager
 from pathlib import Path
-from typing import List, Optional
+from typing import TYPE_CHECKING, Iterator, List, Optional
 
 import typer
+
+if TYPE_CHECKING:
+    from app.store import Store
 
 app = typer.Typer(
     name="sfl",
@@ -54,27 +58,28 @@ def _emit(kind: str, payload: dict) -> None:
                           separators=(",", ":"), allow_nan=False))
 
 
-def _error_code(exc: BaseException) -> int:
-    from app.store.errors import InvalidArgument, NotFoundError
+@contextmanager
+def _errors_end_in_one_line(*, as_json: bool = False) -> Iterator[None]:
+    """Turn the errors raised on purpose (:data:`app.errors.USER_ERRORS`) into :func:`_fail` with
+    the exit code of :data:`app.errors.ERROR_TABLE`."""
+    from app.errors import USER_ERRORS, exit_code
 
-    return 2 if isinstance(exc, (InvalidArgument, NotFoundError, ValueError, FileNotFoundError)) else 1
+    try:
+        yield
+    except USER_ERRORS as exc:
+        _fail(str(exc), exit_code(exc), as_json=as_json)
 
 
-def _user_errors():
-    """The exception types a command turns into a one-line error."""
-    from app.store.errors import StoreError
-
-    return (StoreError, ValueError, FileNotFoundError)
-
-
-def _open_store(project: str, *, as_json: bool = False):
+@contextmanager
+def _project(project: str, *, as_json: bool = False) -> Iterator["Store"]:
+    """The open store of PROJECT for the block (closed afterwards); every error raised on purpose
+    inside, opening included, ends in one line (and the JSON error object with ``as_json``)."""
     from app.projects import resolve_project_arg
     from app.store import Store
 
-    try:
-        return Store.open(resolve_project_arg(project))
-    except _user_errors() as exc:
-        _fail(str(exc), _error_code(exc), as_json=as_json)
+    with _errors_end_in_one_line(as_json=as_json):
+        with Store.open(resolve_project_arg(project)) as store:
+            yield store
 
 
 def parse_ids(tokens: List[str] | str) -> list[int]:
@@ -128,11 +133,9 @@ def demo(
     and serve it in the web tool, printing the URL of its project page."""
     from app.demo import run_demo
 
-    try:
+    with _errors_end_in_one_line():
         summary = run_demo(project, n_pairs=pairs, preset=preset, seed=seed, label_preset=label_preset,
                            workers=workers, force=force)
-    except _user_errors() as exc:
-        _fail(str(exc), _error_code(exc))
     typer.echo(summary)
     if no_serve:
         return
@@ -141,13 +144,11 @@ def demo(
 
 def _serve(paths, *, host: str, port: int, viser_port: int, open_browser: bool) -> None:
     from app.projects import resolve_project_arg
-    from app.serve import serve as run_server
+    from app.web.serve import serve as run_server
 
-    try:
+    with _errors_end_in_one_line():
         roots = [resolve_project_arg(str(p)) for p in paths]
         run_server(roots, host=host, port=port, viser_port=viser_port, open_browser=open_browser)
-    except _user_errors() as exc:
-        _fail(str(exc), _error_code(exc))
 
 
 @app.command()
@@ -171,13 +172,11 @@ def init(
     from app.projects import resolve_project_arg
     from app.store import Store
 
-    try:
+    with _errors_end_in_one_line(as_json=as_json):
         root = resolve_project_arg(path)
         existed = (root / "project.db").is_file()
         with Store.create(root, exist_ok=True) as store:
             info = store.info()
-    except _user_errors() as exc:
-        _fail(str(exc), _error_code(exc), as_json=as_json)
     if as_json:
         _emit("init", {"project": info["name"], "path": info["path"], "created": not existed,
                        "db_schema_version": info["schema_version"]})
@@ -198,12 +197,8 @@ def import_(
     """Register consecutive scans (or pair files) of SOURCE as pairs of PROJECT; idempotent."""
     from app.importer import import_source
 
-    store = _open_store(project, as_json=as_json)
-    try:
-        with store:
-            report = import_source(store, source, format, step=step, limit=limit, preset=preset)
-    except _user_errors() as exc:
-        _fail(str(exc), _error_code(exc), as_json=as_json)
+    with _project(project, as_json=as_json) as store:
+        report = import_source(store, source, format, step=step, limit=limit, preset=preset)
     if as_json:
         _emit("import", report.to_dict())
         return
@@ -231,9 +226,11 @@ def label(
     as_json: bool = typer.Option(False, "--json", help="Print the run report as JSON (no progress bar)."),
 ) -> None:
     """Auto-label the pending pairs of PROJECT in parallel; failures are recorded, the batch goes on."""
-    from app.batch import label_project, progress_bar
+    from app.batch import label_project
+    from app.executors import ENGINES
+    from app.progress import progress_bar
 
-    if engine not in ("process", "dask", "inline"):
+    if engine not in ENGINES:
         _fail(f"--engine must be process, dask or inline, not {engine!r}", as_json=as_json)
     if scheduler is not None and engine != "dask":
         _fail("--scheduler needs --engine dask", as_json=as_json)
@@ -241,16 +238,13 @@ def label(
         ids = parse_ids(pairs) if pairs is not None else None
     except ValueError as exc:
         _fail(f"--pairs: {exc}", as_json=as_json)
-    store = _open_store(project, as_json=as_json)
     previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
-        with store, progress_bar("label", enabled=not as_json) as bar:
+        with _project(project, as_json=as_json) as store, progress_bar("label", enabled=not as_json) as bar:
             report = label_project(store, preset=preset, workers=workers, pair_ids=ids, redo=redo, engine=engine,
                                    scheduler=scheduler, threads=threads, on_progress=bar)
     except KeyboardInterrupt:
         _fail("interrupted; finished pairs are kept, rerun `sfl label` to resume", 130, as_json=as_json)
-    except _user_errors() as exc:
-        _fail(str(exc), _error_code(exc), as_json=as_json)
     finally:
         signal.signal(signal.SIGTERM, previous)
     if as_json:
@@ -285,12 +279,8 @@ def review(
         ids = parse_ids(args[:-1])
     except ValueError as exc:
         _fail(str(exc), as_json=as_json)
-    store = _open_store(project, as_json=as_json)
-    try:
-        with store:
-            rows = store.add_reviews(ids, args[-1], reviewer=reviewer or _user_name(getpass), note=note)
-    except _user_errors() as exc:
-        _fail(str(exc), _error_code(exc), as_json=as_json)
+    with _project(project, as_json=as_json) as store:
+        rows = store.reviews.add(ids, args[-1], reviewer=reviewer or _user_name(getpass), note=note)
     if as_json:
         _emit("review", {"reviews": rows})
     else:
@@ -312,21 +302,17 @@ def export(
     as_json: bool = typer.Option(False, "--json", help="Print the export report as JSON."),
 ) -> None:
     """Write the label sets of reviewed pairs as training samples (atomic, reproducible from its manifest)."""
-    from app.batch import progress_bar
     from app.export import ExportOptions, export_from_manifest, export_project
+    from app.progress import progress_bar
 
-    store = _open_store(project, as_json=as_json)
-    try:
-        with store:
-            if from_manifest is not None:
-                report = export_from_manifest(from_manifest, out, project=store.root, overwrite=overwrite)
-            else:
-                options = ExportOptions(approved_only=approved_only, variants=variants, augment=augment,
-                                        points=points, format=format, seed=seed)
-                with progress_bar("export", unit="pairs", enabled=not as_json) as bar:
-                    report = export_project(store, out, options, overwrite=overwrite, on_progress=bar)
-    except _user_errors() as exc:
-        _fail(str(exc), _error_code(exc), as_json=as_json)
+    with _project(project, as_json=as_json) as store:
+        if from_manifest is not None:
+            report = export_from_manifest(from_manifest, out, project=store.root, overwrite=overwrite)
+        else:
+            options = ExportOptions(approved_only=approved_only, variants=variants, augment=augment,
+                                    points=points, format=format, seed=seed)
+            with progress_bar("export", unit="pairs", enabled=not as_json) as bar:
+                report = export_project(store, out, options, overwrite=overwrite, on_progress=bar)
     if as_json:
         _emit("export", report.to_dict())
         return
@@ -341,12 +327,8 @@ def status(
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Counts by status, mean quality and EPE, failures, and the next pair to review."""
-    store = _open_store(project, as_json=as_json)
-    try:
-        with store:
-            s = store.summary()
-    except _user_errors() as exc:
-        _fail(str(exc), _error_code(exc), as_json=as_json)
+    with _project(project, as_json=as_json) as store:
+        s = store.summary()
     if as_json:
         _emit("status", s)
         return
@@ -380,13 +362,12 @@ def pairs(
     as_json: bool = typer.Option(False, "--json", help="Print the rows as JSON."),
 ) -> None:
     """One row per pair: id, frames, status, quality, EPE when ground truth exists."""
-    store = _open_store(project, as_json=as_json)
-    try:
-        with store:
-            rows = store.list_pairs(status=status or None, sort=sort, descending=desc, limit=limit, offset=offset)
-            total = store.count_pairs(status=status or None)
-    except _user_errors() as exc:
-        _fail(str(exc), _error_code(exc), as_json=as_json)
+    from app.store import PairFilter
+
+    with _project(project, as_json=as_json) as store:
+        where = PairFilter(status=status or None)
+        rows = store.pairs.select(where, sort=sort, descending=desc, limit=limit, offset=offset)
+        total = store.pairs.count(where)
     if as_json:
         _emit("pairs", {"project": store.name, "total": total, "offset": offset, "limit": limit, "pairs": rows})
         return
@@ -416,12 +397,8 @@ def inspect(
         _fail(f"--kind must be auto, scan, pair or sequence, not {kind!r}")
     if frame not in ("auto", "lidar", "camera"):
         _fail(f"--frame must be auto, lidar or camera, not {frame!r}")
-    try:
+    with _errors_end_in_one_line():
         typer.echo(describe(path, kind=kind, frame=None if frame == "auto" else frame))
-    except FileNotFoundError as exc:
-        _fail(str(exc))
-    except ValueError as exc:
-        _fail(str(exc))
 
 
 @app.command()
@@ -448,13 +425,11 @@ def estimate(
         _fail("give SOURCE and TARGET scans, or --pair FILE")
     if pair is not None and (source is not None or target is not None):
         _fail("give either SOURCE TARGET or --pair, not both")
-    try:
+    with _errors_end_in_one_line():
         line = run_estimate(
             source=source, target=target, pair=pair, out=out, preset=preset, frame=frame,
             points=points, iters=iters, seed=seed, threads=threads,
         )
-    except (FileNotFoundError, ValueError) as exc:
-        _fail(str(exc))
     typer.echo(line)
 
 
@@ -469,7 +444,8 @@ def formats() -> None:
 @app.command()
 def version() -> None:
     """Print the installed sfl version."""
-    from importlib.metadata import PackageNotFoundError, version as _version
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as _version
 
     try:
         typer.echo(_version("sfl"))

@@ -12,7 +12,13 @@ import json
 import time
 from pathlib import Path
 
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+)
 
 
 def demo_pair_path(out: Path, k: int) -> Path:
@@ -107,15 +113,16 @@ def run_demo(
     the ``pairs`` format and labelled with ``label_preset`` behind a progress bar. Everything is
     idempotent: a second run finds the files, the pairs and the fits in place and does no work.
     """
-    from app.batch import label_project, labeller_preset_names, progress_bar
+    from app.batch import label_project
     from app.importer import import_source
-    from app.store import Store
+    from app.labelling import check_preset
+    from app.progress import progress_bar
+    from app.store import PairFilter, Store
     from sfl_core.synthetic import SCENE_PRESETS
 
     if preset not in SCENE_PRESETS:
         raise ValueError(f"unknown scene preset {preset!r}; choose one of {', '.join(sorted(SCENE_PRESETS))}")
-    if label_preset not in labeller_preset_names():
-        raise ValueError(f"unknown labeller preset {label_preset!r}; choose one of {', '.join(labeller_preset_names())}")
+    check_preset(label_preset)
     root = Path(project)
     with Store.create(root, exist_ok=True) as store:
         data_summary = write_demo_pairs(root / "data", n_pairs=n_pairs, preset=preset, seed=seed, force=force,
@@ -124,7 +131,7 @@ def run_demo(
         with progress_bar("label", enabled=show_progress) as bar:
             report = label_project(store, preset=label_preset, workers=workers, on_progress=bar)
         summary = store.summary()
-        rows = store.list_pairs(ids=imported.pair_ids)
+        rows = store.pairs.select(PairFilter(ids=imported.pair_ids))
     path = summary["path"]
     lines = [data_summary.splitlines()[0].replace("demo data in", "demo pairs in"),
              f"demo project in {path}: {summary['pairs']} pairs, "

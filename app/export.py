@@ -39,8 +39,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from app.store import Store
-from app.store.errors import ConflictError, ExportError, FileChanged, InvalidArgument, StoreError, os_error
+from app.errors import ConflictError, ExportError, InvalidArgument, StoreError, os_error
+from app.pair_io import file_checksum
+from app.store import PairFilter, PairSource, Store, software_version
 
 EXPORT_FORMATS: tuple[str, ...] = ("npz", "kitti-sf")
 MANIFEST = "manifest.json"
@@ -133,12 +134,6 @@ def write_npy(path: Path, array) -> None:
         np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
 
 
-def _sha256(path: Path) -> str:
-    from app.importer import file_checksum
-
-    return file_checksum(path)
-
-
 def _is_sfl_export(path: Path) -> bool:
     try:
         return json.loads((path / MANIFEST).read_text()).get("schema") == MANIFEST_SCHEMA
@@ -150,26 +145,26 @@ def plan_export(store: Store, options: ExportOptions) -> tuple[list[dict], list[
     """``(pairs, skipped)``: what :func:`export_project` will write, one entry per pair.
 
     Each entry: ``pair_id, name, fit_id, label_set_id, seed, fit_file, fit_sha256, ground_file,
-    quality, epe3d, inputs`` (the pair's sources as :meth:`app.store.Store.pair_inputs`).
+    quality, epe3d, inputs`` (the pair's sources, :meth:`app.store.PairSource.to_dict`).
     """
     from sfl_core.augment import resolve_augment_config, with_overrides
 
     cfg = with_overrides(resolve_augment_config(options.augment), variants=options.variants)
     statuses = ["accepted"] if options.approved_only else ["labelled", "accepted"]
-    rows = store.list_pairs(status=statuses, sort="id")
+    rows = store.pairs.select(PairFilter(status=statuses), sort="id")
     plan, skipped = [], []
     for row in rows:
         if row["fit_id"] is None:
             skipped.append({"pair_id": row["id"], "reason": "no current fit"})
             continue
-        fit = store.get_fit(row["fit_id"])
+        fit = store.fits.get(row["fit_id"])
         seed = pair_seed(options.seed, row["id"])
-        ls = store.label_set(fit_id=fit["id"], augment=options.augment, config=cfg.to_dict(), seed=seed,
+        ls = store.label_sets.ensure(fit_id=fit["id"], augment=options.augment, config=cfg.to_dict(), seed=seed,
                              variants=options.variants)
         plan.append({
             "pair_id": row["id"], "name": row["name"], "fit_id": fit["id"], "label_set_id": ls["id"], "seed": seed,
             "fit_file": fit["path"], "fit_sha256": fit["checksum"], "ground_file": fit["ground_path"],
-            "quality": fit["quality"], "epe3d": fit["epe3d"], "inputs": store.pair_inputs(row["id"]),
+            "quality": fit["quality"], "epe3d": fit["epe3d"], "inputs": store.pairs.source(row["id"]).to_dict(),
         })
     return plan, skipped
 
@@ -192,24 +187,24 @@ def export_project(
     t0 = time.perf_counter()
     out = Path(out)
     _check_target(out, overwrite)
-    job = store.start_job("export", {"out": str(out), **asdict(options)}, exclusive=False)
+    job = store.jobs.start("export", {"out": str(out), **asdict(options)}, exclusive=False)
     try:
         plan, skipped = plan_export(store, options)
         if not plan:
             which = "accepted" if options.approved_only else "labelled or accepted"
             raise ConflictError(f"project {store.name} has no {which} pairs to export"
                                 + (" (accept some with `sfl review`, or pass --all)" if options.approved_only else ""))
-        store.update_job(job["id"], total=len(plan))
+        store.jobs.update(job["id"], total=len(plan))
         manifest = _manifest_head(store.root, options)
         manifest["pairs"] = plan
         n_samples, digest = _write_export(store.root, manifest, out, overwrite, on_progress)
-        row = store.add_export(path=str(out.resolve()), format=options.format, params=asdict(options),
+        row = store.exports.add(path=str(out.resolve()), format=options.format, params=asdict(options),
                                n_pairs=len(plan), n_samples=n_samples, manifest_sha256=digest)
     except BaseException as exc:
-        store.finish_job(job["id"], "cancelled" if isinstance(exc, KeyboardInterrupt) else "failed",
+        store.jobs.finish(job["id"], "cancelled" if isinstance(exc, KeyboardInterrupt) else "failed",
                          f"{type(exc).__name__}: {exc}")
         raise
-    store.finish_job(job["id"], "done", f"{n_samples} samples to {out}")
+    store.jobs.finish(job["id"], "done", f"{n_samples} samples to {out}")
     return ExportReport(project=store.name, path=str(out.resolve()), format=options.format, export_id=row["id"],
                         n_pairs=len(plan), n_samples=n_samples, skipped=skipped, manifest_sha256=digest,
                         seconds=time.perf_counter() - t0)
@@ -246,7 +241,6 @@ def _check_target(out: Path, overwrite: bool) -> None:
 def _manifest_head(root: Path, options: ExportOptions) -> dict:
     import numpy as np
 
-    from app.store import software_version
     from sfl_core.augment import resolve_augment_config, with_overrides
 
     cfg = with_overrides(resolve_augment_config(options.augment), variants=options.variants)
@@ -298,27 +292,11 @@ def _swap_in(tmp: Path, out: Path, overwrite: bool) -> None:
         os.rename(tmp, out)
 
 
-def _load_fit_checked(root: Path, entry: dict):
-    from app.projects import inside_project
-    from sfl_core.labeller.fit import load_fit
-
-    path = inside_project(root, entry["fit_file"])
-    if not path.is_file():
-        raise FileChanged(f"fit file {path} of pair {entry['pair_id']} is missing")
-    if entry.get("fit_sha256") and _sha256(path) != entry["fit_sha256"]:
-        raise FileChanged(f"fit file {path} of pair {entry['pair_id']} changed since it was recorded (checksum differs)")
-    fit = load_fit(path)
-    import numpy as np
-
-    with np.load(inside_project(root, entry["ground_file"])) as z:
-        ground1 = z["ground1"]
-    return fit, ground1
-
-
 def _write_pair(root: Path, entry: dict, manifest: dict, tmp: Path) -> list[dict]:
     import numpy as np
 
-    from app.batch import inputs_from_store, load_inputs
+    from app.pair_io import read_fit_files, read_pair
+    from app.projects import inside_project
     from sfl_core.augment import AugmentConfig, make_label
     from sfl_core.frames import lidar_to_camera
     from sfl_core.metrics import evaluation_mask
@@ -326,16 +304,16 @@ def _write_pair(root: Path, entry: dict, manifest: dict, tmp: Path) -> list[dict
 
     options = manifest["options"]
     cfg = AugmentConfig.from_dict(manifest["augment_config"])
-    inputs = entry["inputs"]
+    pid = entry["pair_id"]
     try:
-        pair = load_inputs(inputs["kind"], inputs["name"], inputs["pair_path"], inputs["pair_format"],
-                           inputs_from_store(inputs))
-        fit, ground1 = _load_fit_checked(root, entry)
+        pair = read_pair(PairSource.from_dict(entry["inputs"]))
+        ground_file = inside_project(root, entry["ground_file"])
+        fit, ground1 = read_fit_files(inside_project(root, entry["fit_file"]), ground_file, n_rows=len(pair.pc1),
+                                      sha256=entry.get("fit_sha256") or None, what=f"the fit of pair {pid}")
+        if ground1 is None:
+            raise FileNotFoundError(f"the ground mask {ground_file} of pair {pid} is missing")
     except (FileNotFoundError, ValueError, StoreError) as exc:
-        raise ExportError(f"pair {entry['pair_id']} cannot be exported: {exc}") from None
-    if len(fit.flow) != len(pair.pc1) or len(ground1) != len(pair.pc1):
-        raise ExportError(f"pair {entry['pair_id']}: the fit has {len(fit.flow)} rows but the source scan "
-                          f"{len(pair.pc1)}; relabel it")
+        raise ExportError(f"pair {pid} cannot be exported: {exc}") from None
     region = evaluation_mask(pair.pc1, ground=ground1)
     if not region.any():
         raise ExportError(f"pair {entry['pair_id']} has no non-ground point within 35 m to export")
@@ -364,7 +342,7 @@ def _write_pair(root: Path, entry: dict, manifest: dict, tmp: Path) -> list[dict
             write_npy(tmp / files[1], lidar_to_camera(label.pc2))
         speed = np.linalg.norm(label.flow.astype(np.float64), axis=1)
         samples.append({
-            "files": files, "sha256": [_sha256(tmp / f) for f in files],
+            "files": files, "sha256": [file_checksum(tmp / f) for f in files],
             "pair_id": entry["pair_id"], "fit_id": entry["fit_id"], "label_set_id": entry["label_set_id"],
             "seed": seed, "variant": v, "n_points": int(label.n_points), "n_dynamic": int(label.dynamic.sum()),
             "n_dynamic_boxes": int(label.dynamic_boxes.sum()), "threshold": float(label.threshold),

@@ -19,7 +19,6 @@ two frames; a file whose checksum changed is updated and its pairs go back to ``
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import os
 import re
 import time
@@ -27,8 +26,10 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from app.errors import InvalidArgument, os_error
+from app.labelling import check_preset
+from app.pair_io import checksum
 from app.store import Store
-from app.store.errors import InvalidArgument, os_error
 
 IMPORT_FORMATS: tuple[str, ...] = ("kitti", "argoverse2", "nuscenes", "folder", "pairs")
 
@@ -44,35 +45,6 @@ frame, with the sensors 1.35 m ahead of and 1.58 m above its origin)."""
 
 # Bytes per point of the scan formats whose point count follows from the file size.
 _RECORD_BYTES = {"kitti": 16, "nuscenes": 20}
-_HASH_CHUNK = 1 << 20
-
-
-def file_checksum(path: str | Path) -> str:
-    """``"sha256:<hex>"`` of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(_HASH_CHUNK), b""):
-            h.update(chunk)
-    return "sha256:" + h.hexdigest()
-
-
-def folder_fingerprint(path: str | Path) -> str:
-    """``"listing-sha256:<hex>"`` over every file's relative path, size and modification time.
-
-    Pair folders (an Argoverse 2 log holds a whole drive) are fingerprinted rather than hashed.
-    """
-    root = Path(path)
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        if p.is_file():
-            st = p.stat()
-            h.update(f"{p.relative_to(root).as_posix()}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
-    return "listing-sha256:" + h.hexdigest()
-
-
-def checksum(path: str | Path) -> str:
-    """:func:`file_checksum` for a file, :func:`folder_fingerprint` for a folder."""
-    return folder_fingerprint(path) if Path(path).is_dir() else file_checksum(path)
 
 
 def _natural_key(name: str) -> tuple:
@@ -163,7 +135,7 @@ def import_source(
     if not src.exists():
         raise FileNotFoundError(f"import source {src} does not exist")
     if preset is not None:
-        _check_preset(preset)
+        check_preset(preset)
     src_abs = os.path.abspath(src)
     report = ImportReport(project=store.name, source=src_abs, format=format, step=step if format != "pairs" else 1)
     if format == "pairs":
@@ -180,17 +152,17 @@ def import_source(
         raise (os_error(exc, f"reading {src}") or exc) from None
 
     with store.write():
-        source_id = store.register_source(src_abs, format, report.step, report.notes)
+        source_id = store.frames.register_source(src_abs, format, report.step, report.notes)
         ids = []
         for f in frames:
-            fid, outcome = store.register_frame(
+            fid, outcome = store.frames.register(
                 source_id=source_id, path=f.path, key=f.key, name=f.name, format=f.format, checksum=f.checksum,
                 frame_index=f.frame_index, timestamp=f.timestamp, n_points=f.n_points, pose=f.pose,
             )
             ids.append(fid)
             setattr(report, f"frames_{outcome}", getattr(report, f"frames_{outcome}") + 1)
         for p in pairs:
-            pid, outcome = store.register_pair(
+            pid, outcome = store.pairs.register(
                 source_id=source_id, frame1_id=ids[p.frame1], frame2_id=ids[p.frame2], name=p.name, preset=p.preset,
                 flow_kind=p.flow_kind, pair_path=p.pair_path, pair_format=p.pair_format, error=p.error,
             )
@@ -200,15 +172,6 @@ def import_source(
                 report.failed.append({"pair_id": pid, "name": p.name, "error": p.error})
     report.seconds = time.perf_counter() - t0
     return report
-
-
-def _check_preset(preset: str) -> None:
-    # The preset list lives beside the labeller, which imports torch; this keeps import light.
-    from app.batch import labeller_preset_names
-
-    names = labeller_preset_names()
-    if preset not in names:
-        raise InvalidArgument(f"unknown labeller preset {preset!r}; choose from {', '.join(names)}")
 
 
 def _scan_sequence(src: Path, format: str, step: int, limit: int | None, preset: str | None,
@@ -281,10 +244,10 @@ def _pair_candidates(src: Path, report: ImportReport) -> list[Path]:
 
 def _known_pair(store: Store, path: Path, digest: str) -> tuple[list[_Frame], _Pair] | None:
     """The frames and pair already registered for an unchanged pair file (so it is not read again)."""
-    rows = [store.find_frame(str(path), key) for key in ("pc1", "pc2")]
+    rows = [store.frames.find(str(path), key) for key in ("pc1", "pc2")]
     if any(r is None or r["checksum"] != digest for r in rows):
         return None
-    pair = store.find_pair(rows[0]["id"], rows[1]["id"])
+    pair = store.pairs.find(rows[0]["id"], rows[1]["id"])
     if pair is None or pair["error"]:
         return None
     frames = [_Frame(path=r["path"], key=r["key"], name=r["name"], format=r["format"], checksum=r["checksum"],

@@ -16,7 +16,7 @@ import os
 import re
 from pathlib import Path
 
-from app.store.errors import InvalidProjectPath
+from app.errors import InvalidProjectPath
 
 DEFAULT_PROJECTS_DIR = Path("projects")
 """Where bare project names live, relative to the working directory."""

@@ -14,9 +14,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from store_label_throughput import synthetic_project
+
 from app.batch import label_project
 from app.export import ExportOptions, export_from_manifest, export_project
-from store_label_throughput import synthetic_project
+from app.store import PairFilter
 
 
 def main() -> None:
@@ -34,7 +36,7 @@ def main() -> None:
             t = time.perf_counter()
             label = label_project(store, engine="inline")
             print(f"labelled {label.done} '{args.scene}' pairs ({args.preset}) in {time.perf_counter() - t:.1f} s")
-            store.add_reviews([p["id"] for p in store.list_pairs(status="labelled")], "accept", reviewer="bench")
+            store.reviews.add([p["id"] for p in store.pairs.select(PairFilter(status="labelled"))], "accept", reviewer="bench")
             for fmt in ("npz", "kitti-sf"):
                 opts = ExportOptions(variants=args.variants, points=args.points, format=fmt)
                 r = export_project(store, tmp / f"out-{fmt}", opts)

@@ -41,7 +41,7 @@ def run(template: Path, dest: Path, preset: str, **kwargs) -> tuple[float, dict]
         t = time.perf_counter()
         report = label_project(store, preset=preset, **kwargs)
         wall = time.perf_counter() - t
-        fits = [store.get_fit(p["fit_id"]) for p in store.list_pairs() if p["fit_id"]]
+        fits = [store.fits.get(p["fit_id"]) for p in store.pairs.select() if p["fit_id"]]
     assert report.done + report.failed == report.total, report
     task_s = sum(f["seconds"] or 0.0 for f in fits)
     return wall, {"done": report.done, "failed": report.failed, "task_s": task_s, "workers": report.workers}

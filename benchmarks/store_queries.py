@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.store import Store, utc_now
+from app.store import PairFilter, Store, utc_now
 
 
 def fill(store: Store, n: int, seed: int = 0) -> None:
@@ -76,13 +76,13 @@ def main() -> None:
             print("in-process query times (median of 7):")
             for name, fn in (
                 ("summary() = sfl status", store.summary),
-                ("status_counts()", store.status_counts),
-                ("list_pairs(limit=50, sort=quality desc)", lambda: store.list_pairs(limit=50, sort="quality", descending=True)),
-                ("list_pairs(status=labelled, limit=50, offset=20000)", lambda: store.list_pairs(status="labelled", limit=50, offset=20000)),
-                ("count_pairs(status=labelled)", lambda: store.count_pairs(status="labelled")),
-                ("next_pair_to_review()", store.next_pair_to_review),
-                ("list_pairs() all rows", store.list_pairs),
-                ("list_pairs(sort=epe desc) all rows", lambda: store.list_pairs(sort="epe", descending=True)),
+                ("pairs.status_counts()", store.pairs.status_counts),
+                ("pairs.select(limit=50, sort=quality desc)", lambda: store.pairs.select(limit=50, sort="quality", descending=True)),
+                ("pairs.select(status=labelled, limit=50, offset=20000)", lambda: store.pairs.select(PairFilter(status="labelled"), limit=50, offset=20000)),
+                ("pairs.count(status=labelled)", lambda: store.pairs.count(PairFilter(status="labelled"))),
+                ("pairs.next_to_review()", store.pairs.next_to_review),
+                ("pairs.select() all rows", store.pairs.select),
+                ("pairs.select(sort=epe desc) all rows", lambda: store.pairs.select(sort="epe", descending=True)),
             ):
                 print(f"  {name:<54} {timed(fn, 7) * 1000:8.1f} ms")
         print("whole commands in a new process (median of 5):")

@@ -103,7 +103,7 @@ class ViserProbe:
 def oracle_scene(preset: str = "default", seed: int = 1):
     """``(sim, PairScene)`` of a synthetic pair with an oracle fit (true boxes and motions, P_M
     0.95 for moving objects and 0.1 for static ones, the true flow)."""
-    from app.viewer import PairScene
+    from app.web.viewer import PairScene
     from sfl_core.labeller.fit import MotionFit
     from sfl_core.synthetic import simulate_pair
 

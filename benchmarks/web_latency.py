@@ -18,7 +18,7 @@ import time
 import numpy as np
 from web_common import ViserProbe, oracle_scene
 
-from app.viewer import PREVIEW_DEBOUNCE_S, Viewer
+from app.web.viewer import PREVIEW_DEBOUNCE_S, Viewer
 
 
 def main() -> None:

@@ -21,8 +21,8 @@ from dataclasses import replace
 
 from web_common import ViserProbe
 
-from app.jobs import LIVE_STEP_EVERY
-from app.viewer import PairScene, Viewer
+from app.web.jobs import LIVE_STEP_EVERY
+from app.web.viewer import PairScene, Viewer
 
 
 def main() -> None:
@@ -34,12 +34,12 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own choice)")
     args = ap.parse_args()
 
+    import torch
+
     from sfl_core.labeller.config import resolve_labeller_config
     from sfl_core.pipeline import estimate
     from sfl_core.preprocess import preprocess
     from sfl_core.synthetic import simulate_pair
-
-    import torch
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -17,9 +17,9 @@ import statistics
 import tempfile
 import threading
 import time
+import urllib.request
 from pathlib import Path
 
-import urllib.request
 from store_queries import fill, timed
 
 from app.store import Store
@@ -35,8 +35,8 @@ def main() -> None:
 
     import uvicorn
 
-    from app.main import create_app
-    from app.settings import Settings
+    from app.web.main import create_app
+    from app.web.settings import Settings
 
     with tempfile.TemporaryDirectory() as tmp:
         projects = Path(tmp) / "projects"

@@ -11,9 +11,9 @@ import pytest
 from fastapi.testclient import TestClient
 from web_helpers import make_project
 
-from app.main import create_app
-from app.settings import Settings
 from app.store import Store
+from app.web.main import create_app
+from app.web.settings import Settings
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +63,7 @@ def _wait_job(client, job_id: int, project: str = "demo", timeout: float = 60.0)
 def test_every_api_route_has_a_docstring_and_is_in_the_openapi_schema(client):
     schema = client.get("/openapi.json").json()
     documented = {(path, method.upper()) for path, ops in schema["paths"].items() for method in ops}
-    from app.routes import ROUTERS
+    from app.web.routes import ROUTERS
 
     routes = [r for router in ROUTERS for r in router.routes] + list(client.app.routes)
     api_routes = [r for r in routes if getattr(r, "path", "").startswith("/api")]
@@ -225,7 +225,7 @@ def test_reviews_save_at_once_and_the_queue_is_worst_first(client, projects):
     body = res.json()
     assert body["pair"]["status"] == "accepted" and body["review"]["reviewer"] == "ann" and body["next"]["id"] == better
     with Store.open(projects / "demo") as store:  # saved in the store, not just answered
-        assert store.get_pair(worst)["status"] == "accepted"
+        assert store.pairs.get(worst)["status"] == "accepted"
     client.post(f"/api/projects/demo/pairs/{worst}/reviews", json={"decision": "reject", "reviewer": "bob"})
     history = client.get(f"/api/projects/demo/pairs/{worst}/reviews").json()["reviews"]
     assert [r["decision"] for r in history] == ["reject", "accept"]
@@ -325,7 +325,7 @@ def test_explicit_project_paths_and_settings_from_the_environment(tmp_path, proj
         assert [p["name"] for p in c.get("/api/projects").json()["projects"]] == ["drive7"]
         assert c.get("/api/projects/drive7/pairs").json()["total"] == 3
         _error(c.get("/api/projects/demo"), 404)
-    from app.routes.deps import ProjectRegistry
+    from app.web.state import ProjectRegistry
 
     shutil.copytree(projects / "demo", tmp_path / "other" / "drive7")
     with pytest.raises(ValueError, match="both named"):
@@ -358,8 +358,8 @@ def test_stopping_the_server_cancels_its_jobs(projects):
         t0 = time.perf_counter()
     assert time.perf_counter() - t0 < 12
     with Store.open(projects / "demo") as store:
-        assert store.get_job(job_id)["state"] == "cancelled"
-        assert store.get_pair(2)["status"] == "labelled"
+        assert store.jobs.get(job_id)["state"] == "cancelled"
+        assert store.pairs.get(2)["status"] == "labelled"
 
 
 def test_serve_helpers_and_a_served_project(tmp_path, projects):
@@ -371,8 +371,8 @@ def test_serve_helpers_and_a_served_project(tmp_path, projects):
     import sys
     import urllib.request
 
-    from app.serve import check_port_free, project_url, serve
-    from app.store import InvalidArgument, ProjectNotFound
+    from app.errors import InvalidArgument, ProjectNotFound
+    from app.web.serve import check_port_free, project_url, serve
 
     assert project_url("0.0.0.0", 8000, "demo") == "http://127.0.0.1:8000/projects/demo"
     assert project_url("127.0.0.1", 9000) == "http://127.0.0.1:9000/"
@@ -387,7 +387,7 @@ def test_serve_helpers_and_a_served_project(tmp_path, projects):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    code = f"from app.serve import serve; serve([{str(projects / 'demo')!r}], port={port}, viser_port=0)"
+    code = f"from app.web.serve import serve; serve([{str(projects / 'demo')!r}], port={port}, viser_port=0)"
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             cwd=Path(__file__).resolve().parents[1])
     try:

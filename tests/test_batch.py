@@ -15,10 +15,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from app.batch import PairTask, label_project, run_pair_task
+from app.batch import label_project
 from app.cli import app
+from app.errors import DiskFullError, ProjectBusy
 from app.importer import import_source
-from app.store import DiskFullError, ProjectBusy, Store
+from app.labelling import LabelTask, label_pair
+from app.store import PairFilter, Store
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
@@ -64,10 +66,10 @@ def test_labelling_records_quality_epe_and_fit_files(tmp_path, pair_dir):
     assert (report.total, report.done, report.failed, report.state) == (3, 3, 0, "done")
     assert events[0]["pair_id"] is None and events[-1]["done"] == 3 and len(events) == 4
 
-    rows = store.list_pairs()
+    rows = store.pairs.select()
     assert [r["status"] for r in rows] == ["labelled"] * 3
     gt_row, frames_row = rows[0], rows[2]
-    fit = store.get_fit(gt_row["fit_id"])
+    fit = store.fits.get(gt_row["fit_id"])
     fit_file = store.project_file(fit["path"])
     assert fit_file.is_file() and fit_file.with_suffix(".json").is_file()
     saved = load_fit(fit_file)
@@ -89,28 +91,23 @@ def test_labelling_records_quality_epe_and_fit_files(tmp_path, pair_dir):
     before = {r["id"]: r["fit_id"] for r in rows}
     redo = label_project(store, engine="inline", pair_ids=[rows[1]["id"]], redo=True)
     assert redo.done == 1
-    after = {r["id"]: r["fit_id"] for r in store.list_pairs()}
+    after = {r["id"]: r["fit_id"] for r in store.pairs.select()}
     assert after[rows[1]["id"]] != before[rows[1]["id"]]
     assert after[rows[0]["id"]] == before[rows[0]["id"]] and after[rows[2]["id"]] == before[rows[2]["id"]]
-    assert len(store.list_fits(rows[1]["id"])) == 2
+    assert len(store.fits.select(rows[1]["id"])) == 2
 
 
 def test_the_task_is_idempotent(tmp_path, pair_dir):
     store = _project(tmp_path, pair_dir, n=1)
-    pid = store.pair_ids()[0]
-    fit = store.begin_fit(pid, job_id=None, preset="fast")
-    inputs = store.pair_inputs(pid)
-    from app.batch import inputs_from_store
-
-    task = PairTask(pair_id=pid, fit_id=fit["id"], name=inputs["name"], kind=inputs["kind"],
-                    pair_path=inputs["pair_path"], pair_format=inputs["pair_format"], frames=inputs_from_store(inputs),
-                    preset="fast", fit_path=str(store.project_file(fit["path"])),
-                    ground_path=str(store.project_file(fit["ground_path"])))
-    first = run_pair_task(task)
+    pid = store.pairs.ids()[0]
+    fit = store.fits.begin(pid, job_id=None, preset="fast")
+    task = LabelTask(source=store.pairs.source(pid), fit_id=fit["id"], preset="fast",
+                     fit_path=str(store.project_file(fit["path"])), ground_path=str(store.project_file(fit["ground_path"])))
+    first = label_pair(task)
     files = sorted(p.name for p in store.project_file(fit["path"]).parent.iterdir())
     with np.load(task.fit_path) as z:
         flow = z["flow"]
-    second = run_pair_task(task)
+    second = label_pair(task)
     assert first.ok and second.ok
     assert sorted(p.name for p in store.project_file(fit["path"]).parent.iterdir()) == files
     assert files == ["fit_000001.ground.npz", "fit_000001.json", "fit_000001.npz"]
@@ -130,46 +127,46 @@ def test_failures_are_recorded_and_the_batch_goes_on(tmp_path, pair_dir):
     store = Store.create(tmp_path / "p")
     import_source(store, seq, "kitti", preset="fast")
     import_source(store, pair_dir, "pairs", preset="fast", limit=1)
-    names = {r["name"]: r["id"] for r in store.list_pairs()}
+    names = {r["name"]: r["id"] for r in store.pairs.select()}
     os.remove(velo / "000011.bin")  # 000010-000011 loses a scan; 000011-000012 too
     report = label_project(store, engine="inline")
     assert (report.total, report.done, report.failed) == (4, 1, 3)
-    errors = {r["name"]: r["error"] for r in store.list_pairs(status="failed")}
+    errors = {r["name"]: r["error"] for r in store.pairs.select(PairFilter(status="failed"))}
     assert "000011.bin is missing" in errors["000010-000011"]
     assert "000012.bin" in errors["000012-000013"] and "Traceback" not in errors["000012-000013"]
-    assert store.get_pair(names["pair_000"])["status"] == "labelled"
+    assert store.pairs.get(names["pair_000"])["status"] == "labelled"
     s = store.summary()
     assert s["failed"] == 3 and {f["pair_id"] for f in s["failures"]} == {names[n] for n in errors}
-    fit = store.get_fit(store.list_fits(names["000012-000013"])[0]["id"])
+    fit = store.fits.get(store.fits.select(names["000012-000013"])[0]["id"])
     assert fit["state"] == "failed" and fit["error_detail"]
 
 
 def test_disk_full_and_permission_errors_stop_the_run_and_put_pairs_back(tmp_path, pair_dir, monkeypatch):
-    import app.batch as batch
+    import app.labelling as labelling
 
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(batch, "write_fit_files", full)
+    monkeypatch.setattr(labelling, "write_fit_files", full)
     store = _project(tmp_path, pair_dir, n=3)
     with pytest.raises(DiskFullError, match="disk full while writing the fit"):
         label_project(store, engine="inline")
-    assert store.status_counts()["new"] == 3 and store.status_counts()["failed"] == 0
-    assert store.list_jobs()[0]["state"] == "failed"
-    assert {f["state"] for pid in store.pair_ids() for f in store.list_fits(pid)} <= {"interrupted"}
+    assert store.pairs.status_counts()["new"] == 3 and store.pairs.status_counts()["failed"] == 0
+    assert store.jobs.select()[0]["state"] == "failed"
+    assert {f["state"] for pid in store.pairs.ids() for f in store.fits.select(pid)} <= {"interrupted"}
 
     def denied(*args, **kwargs):
         raise PermissionError(errno.EACCES, "Permission denied")
 
-    monkeypatch.setattr(batch, "write_fit_files", denied)
+    monkeypatch.setattr(labelling, "write_fit_files", denied)
     res = runner.invoke(app, ["label", str(store.root), "--engine", "inline", "--pairs", "1"])
     assert res.exit_code == 1 and "permission denied writing" in res.output and "Traceback" not in res.output
-    assert store.status_counts()["new"] == 3
+    assert store.pairs.status_counts()["new"] == 3
 
 
 def test_a_second_run_is_refused_while_the_first_is_alive(tmp_path, pair_dir):
     store = _project(tmp_path, pair_dir, n=1)
-    store.start_job("label", {})
+    store.jobs.start("label", {})
     with pytest.raises(ProjectBusy):
         label_project(store, engine="inline")
     res = runner.invoke(app, ["label", str(store.root), "--engine", "inline"])
@@ -183,7 +180,7 @@ def test_process_pool_with_two_workers(tmp_path, pair_dir):
     r = json.loads(res.output)
     assert r["schema"] == "sfl.label" and r["done"] == 3 and r["failed"] == 0 and r["workers"] == 2
     assert r["engine"] == "process" and r["pairs_per_s"] > 0
-    pids = {store.get_fit(p["fit_id"])["worker"].split(":")[1] for p in store.list_pairs()}
+    pids = {store.fits.get(p["fit_id"])["worker"].split(":")[1] for p in store.pairs.select()}
     assert str(os.getpid()) not in pids
 
 
@@ -197,7 +194,7 @@ def test_dask_local_cluster_with_two_workers(tmp_path, pair_dir):
     assert res.exit_code == 0, res.output
     r = json.loads(res.output)
     assert r["engine"] == "dask" and r["workers"] == 2 and r["done"] == 3
-    assert store.status_counts()["labelled"] == 3
+    assert store.pairs.status_counts()["labelled"] == 3
     res = runner.invoke(app, ["label", str(store.root), "--scheduler", "tcp://127.0.0.1:1"])
     assert res.exit_code == 2 and "--scheduler needs --engine dask" in res.output
 
@@ -210,7 +207,7 @@ def test_kill_9_mid_batch_loses_only_pairs_in_flight(tmp_path, pair_dir):
     )
     deadline = time.monotonic() + 90
     try:
-        while store.status_counts()["labelled"] < 1:
+        while store.pairs.status_counts()["labelled"] < 1:
             assert proc.poll() is None, proc.stderr.read().decode()
             assert time.monotonic() < deadline, "the labelling subprocess made no progress"
             time.sleep(0.1)
@@ -218,16 +215,16 @@ def test_kill_9_mid_batch_loses_only_pairs_in_flight(tmp_path, pair_dir):
         os.killpg(proc.pid, signal.SIGKILL)  # the driver and its worker process
         proc.wait()
     assert store.integrity_check() == "ok"
-    counts = store.status_counts()
+    counts = store.pairs.status_counts()
     assert 1 <= counts["labelled"] < 4, counts
-    done_before = {p["id"]: p["fit_id"] for p in store.list_pairs(status="labelled")}
+    done_before = {p["id"]: p["fit_id"] for p in store.pairs.select(PairFilter(status="labelled"))}
     assert counts["labelling"] >= 1  # the pairs in flight when the driver died
 
     report = label_project(store, engine="inline")
     assert report.total == 4 - len(done_before) and report.done == report.total
-    after = {p["id"]: p["fit_id"] for p in store.list_pairs()}
+    after = {p["id"]: p["fit_id"] for p in store.pairs.select()}
     assert all(after[i] == f for i, f in done_before.items())  # finished pairs were not redone
-    assert store.status_counts()["labelled"] == 4
-    jobs = store.list_jobs()
+    assert store.pairs.status_counts()["labelled"] == 4
+    jobs = store.jobs.select()
     assert jobs[-1]["state"] == "interrupted" and jobs[0]["state"] == "done"
     assert store.integrity_check() == "ok"

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -53,7 +53,7 @@ def test_demo_creates_a_labelled_project_and_is_idempotent(tmp_path):
     assert pair.flow_kind == "gt" and pair.flow.shape == pair.pc1.shape
     assert pair.dynamic.any() and pair.ground1.any() and pair.ego_T is not None
     with Store.open(project) as store:
-        assert store.status_counts()["labelled"] == 2 and all(r["epe3d"] is not None for r in store.list_pairs())
+        assert store.pairs.status_counts()["labelled"] == 2 and all(r["epe3d"] is not None for r in store.pairs.select())
         fits = store.summary()["fits"]
     before = (project / "data" / "pair_000.npz").stat().st_mtime_ns
     res = runner.invoke(app, args)

@@ -21,7 +21,7 @@ import pytest
 from web_helpers import make_project
 
 from app.store import Store
-from app.viewer import LAYER_COLOURS
+from app.web.viewer import LAYER_COLOURS
 
 pytestmark = pytest.mark.browser
 
@@ -49,8 +49,8 @@ def server(tmp_path):
     """A live web tool on a free port, serving a tiny project (pairs 1-2 labelled, 3 new)."""
     import uvicorn
 
-    from app.main import create_app
-    from app.settings import Settings
+    from app.web.main import create_app
+    from app.web.settings import Settings
 
     root = make_project(tmp_path / "projects", "demo", n_pairs=3, labelled=2)
     app = create_app(Settings(projects_dir=tmp_path / "projects", viser_port=0, label_engine="inline"))
@@ -169,9 +169,9 @@ def test_review_walkthrough(browser, server):
     page.keyboard.press("r")
     page.wait_for_selector("body[data-decision='reject']")
     with Store.open(root) as store:
-        assert store.get_pair(worst)["status"] == "accepted"
-        assert store.get_pair(3 - worst)["status"] == "rejected"
-        assert store.list_reviews(worst)[0]["reviewer"] == "e2e"
+        assert store.pairs.get(worst)["status"] == "accepted"
+        assert store.pairs.get(3 - worst)["status"] == "rejected"
+        assert store.reviews.select(worst)[0]["reviewer"] == "e2e"
 
     # Export the approved pair from the project page and check the files.
     page.goto(f"{base}/projects/demo")

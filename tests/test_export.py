@@ -12,9 +12,11 @@ from typer.testing import CliRunner
 
 from app.batch import label_project
 from app.cli import app
+from app.errors import ConflictError, ExportError
 from app.export import ExportOptions, export_from_manifest, export_project
-from app.importer import file_checksum, import_source
-from app.store import ConflictError, ExportError, Store
+from app.importer import import_source
+from app.pair_io import file_checksum
+from app.store import Store
 
 runner = CliRunner()
 
@@ -33,7 +35,7 @@ def project(tmp_path_factory):
     import_source(store, base / "src", "pairs", preset="fast")
     report = label_project(store, engine="inline")
     assert report.done == 3
-    store.add_reviews([1, 2], "accept", reviewer="ana")
+    store.reviews.add([1, 2], "accept", reviewer="ana")
     yield store
     store.close()
 
@@ -54,7 +56,7 @@ def test_npz_samples_hold_exact_labels_and_the_fit(project, tmp_path):
                                                      "000002_001.npz", "manifest.json"]
     manifest = json.loads((out / "manifest.json").read_text())
     entry = manifest["pairs"][0]
-    fit_row = project.get_fit(entry["fit_id"])
+    fit_row = project.fits.get(entry["fit_id"])
     fit = load_fit(project.project_file(fit_row["path"]))
     pair = load_pair(entry["inputs"]["pair_path"])
     with np.load(project.project_file(fit_row["ground_path"])) as g:
@@ -72,7 +74,7 @@ def test_npz_samples_hold_exact_labels_and_the_fit(project, tmp_path):
     assert int(s["variant"]) == 1 and int(s["pair_id"]) == 1 and int(s["seed"]) == entry["seed"]
     assert not np.allclose(s["label_ego_T"], fit.ego_T)  # the paper preset perturbs the ego motion
 
-    ls = project.get_label_set(int(s["label_set_id"]))
+    ls = project.label_sets.get(int(s["label_set_id"]))
     assert ls["fit_id"] == entry["fit_id"] and ls["variants"] == 2 and ls["augment"] == "paper"
     assert entry["fit_sha256"] == file_checksum(project.project_file(fit_row["path"]))
     assert entry["inputs"]["frames"][0]["checksum"] == file_checksum(entry["inputs"]["pair_path"])
@@ -80,7 +82,7 @@ def test_npz_samples_hold_exact_labels_and_the_fit(project, tmp_path):
     assert sample["files"] == ["000001_001.npz"] and sample["sha256"] == [file_checksum(out / "000001_001.npz")]
     assert sample["n_points"] == 4096 and sample["mean_flow_m"] > 0
     assert manifest["software"]["sfl"] and manifest["augment_config"]["name"] == "paper"
-    row = project.get_export(r.export_id)
+    row = project.exports.get(r.export_id)
     assert row["manifest_sha256"] == file_checksum(out / "manifest.json") == r.manifest_sha256
 
     plain = export_project(project, tmp_path / "plain", ExportOptions(augment="none", points=0))
@@ -92,7 +94,7 @@ def test_npz_samples_hold_exact_labels_and_the_fit(project, tmp_path):
 def fit_flow(store: Store, pair_id: int) -> np.ndarray:
     from sfl_core.labeller.fit import load_fit
 
-    return load_fit(store.project_file(store.get_fit(store.get_pair(pair_id)["fit_id"])["path"])).flow
+    return load_fit(store.project_file(store.fits.get(store.pairs.get(pair_id)["fit_id"])["path"])).flow
 
 
 def test_kitti_sf_layout_is_camera_frame_ground_free_and_row_aligned(project, tmp_path):
@@ -149,7 +151,7 @@ def test_a_failed_export_leaves_nothing_and_existing_folders_are_protected(proje
         export_project(project, out, ExportOptions(points=512))
     assert "nothing was written" in str(err.value)
     assert not out.exists() and list((tmp_path / "full").iterdir()) == []
-    assert project.list_jobs()[0]["state"] == "failed"
+    assert project.jobs.select()[0]["state"] == "failed"
     monkeypatch.setattr(export_mod, "write_npz", real)
 
     mine = tmp_path / "mine"
@@ -182,3 +184,4 @@ def test_export_command_json_and_nothing_to_export(project, tmp_path):
             export_project(empty, tmp_path / "y")
     res = runner.invoke(app, ["export", str(tmp_path / "empty"), str(tmp_path / "y")])
     assert res.exit_code == 1 and "no accepted pairs to export" in res.output and not (tmp_path / "y").exists()
+

@@ -13,10 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from app.cli import app
-from app.projects import check_project_name, inside_project, project_dir_for_name, resolve_project_arg
-from app.store import (
-    PAIR_STATUSES,
-    SCHEMA_VERSION,
+from app.errors import (
     ConflictError,
     InvalidArgument,
     InvalidProjectPath,
@@ -25,9 +22,15 @@ from app.store import (
     ProjectExists,
     ProjectNotFound,
     SchemaTooNew,
-    Store,
     StoreBusy,
 )
+from app.projects import (
+    check_project_name,
+    inside_project,
+    project_dir_for_name,
+    resolve_project_arg,
+)
+from app.store import PAIR_STATUSES, SCHEMA_VERSION, PairFilter, Store
 from app.store.schema import migrations
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,11 +41,11 @@ def _fill(store: Store, n: int, *, gt_every: int = 2) -> list[int]:
     """Register ``n`` pairs of fake frames; pair k gets quality (k * 7 % n) / 100 once "fitted"."""
     ids = []
     with store.write():
-        src = store.register_source("/data/seq", "kitti", 1, [])
-        frames = [store.register_frame(source_id=src, path=f"/data/seq/{i:06d}.bin", key="", name=f"{i:06d}",
+        src = store.frames.register_source("/data/seq", "kitti", 1, [])
+        frames = [store.frames.register(source_id=src, path=f"/data/seq/{i:06d}.bin", key="", name=f"{i:06d}",
                                        format="kitti", checksum=f"sha256:{i}", n_points=100)[0] for i in range(n + 1)]
         for k in range(n):
-            pid, outcome = store.register_pair(source_id=src, frame1_id=frames[k], frame2_id=frames[k + 1],
+            pid, outcome = store.pairs.register(source_id=src, frame1_id=frames[k], frame2_id=frames[k + 1],
                                                name=f"p{k}", preset="fast",
                                                flow_kind="gt" if k % gt_every == 0 else "none")
             assert outcome == "added"
@@ -51,8 +54,8 @@ def _fill(store: Store, n: int, *, gt_every: int = 2) -> list[int]:
 
 
 def _fake_fit(store: Store, pair_id: int, quality: float | None, *, ok: bool = True, epe: float | None = None) -> int:
-    fit = store.begin_fit(pair_id, job_id=None, preset="fast")
-    store.finish_fit(fit["id"], {"ok": ok, "quality": quality, "outlier_share": 0.1, "epe3d": epe,
+    fit = store.fits.begin(pair_id, job_id=None, preset="fast")
+    store.fits.finish(fit["id"], {"ok": ok, "quality": quality, "outlier_share": 0.1, "epe3d": epe,
                                  "error": None if ok else "scan file x is missing", "config": {"a": 1},
                                  "n_boxes": 3, "n_kept": 1, "n_dynamic": 10, "final_loss": 0.5, "seconds": 1.0})
     return fit["id"]
@@ -114,7 +117,7 @@ def test_permission_and_disk_errors_are_one_sentence(tmp_path, monkeypatch):
     res = runner.invoke(app, ["init", str(tmp_path / "locked" / "proj")])
     assert res.exit_code == 1 and "permission denied while creating the project folder" in res.output
     assert "Traceback" not in res.output
-    from app.store.errors import DiskFullError, os_error
+    from app.errors import DiskFullError, os_error
 
     full = os_error(OSError(errno.ENOSPC, "No space left on device", "/x/y"), "writing y")
     assert isinstance(full, DiskFullError) and str(full).startswith("disk full while writing y (/x/y)")
@@ -159,43 +162,43 @@ def test_list_pairs_pages_sorts_and_filters(store):
     for k, pid in enumerate(ids[:9]):
         _fake_fit(store, pid, quality=(k * 7 % 9) / 100, epe=k / 10 if k % 2 == 0 else None)
     _fake_fit(store, ids[9], quality=None, ok=False)
-    counts = store.status_counts()
+    counts = store.pairs.status_counts()
     assert counts == {"new": 2, "labelling": 0, "labelled": 9, "failed": 1, "accepted": 0, "rejected": 0}
     assert list(counts) == list(PAIR_STATUSES)
 
-    worst_first = store.list_pairs(status="labelled", sort="quality", descending=True)
+    worst_first = store.pairs.select(PairFilter(status="labelled"), sort="quality", descending=True)
     qualities = [r["quality"] for r in worst_first]
     assert qualities == sorted(qualities, reverse=True) and len(qualities) == 9
-    best_first = store.list_pairs(sort="quality")
+    best_first = store.pairs.select(sort="quality")
     assert [r["quality"] for r in best_first[:9]] == sorted(qualities)
     assert all(r["quality"] is None for r in best_first[9:])  # no value sorts last
 
-    page1 = store.list_pairs(limit=5)
-    page2 = store.list_pairs(limit=5, offset=5)
-    page3 = store.list_pairs(limit=5, offset=10)
+    page1 = store.pairs.select(limit=5)
+    page2 = store.pairs.select(limit=5, offset=5)
+    page3 = store.pairs.select(limit=5, offset=10)
     assert [r["id"] for r in page1 + page2 + page3] == ids
-    assert store.count_pairs() == 12 and store.count_pairs(status=["new", "failed"]) == 3
-    assert {r["id"] for r in store.list_pairs(has_gt=True)} == set(ids[::2])
-    assert all(0.02 <= r["quality"] <= 0.05 for r in store.list_pairs(quality_min=0.02, quality_max=0.05))
+    assert store.pairs.count() == 12 and store.pairs.count(PairFilter(status=["new", "failed"])) == 3
+    assert {r["id"] for r in store.pairs.select(PairFilter(has_gt=True))} == set(ids[::2])
+    assert all(0.02 <= r["quality"] <= 0.05 for r in store.pairs.select(PairFilter(quality_min=0.02, quality_max=0.05)))
     row = page1[0]
     assert {"id", "name", "status", "frame1", "frame2", "quality", "epe3d", "has_gt", "fit_id", "error"} <= set(row)
     assert row["frame1"] == "000000" and row["frame2"] == "000001" and row["has_gt"] is True
-    failed = store.list_pairs(status="failed")[0]
+    failed = store.pairs.select(PairFilter(status="failed"))[0]
     assert failed["error"] == "scan file x is missing"
     with pytest.raises(InvalidArgument, match="unknown sort key"):
-        store.list_pairs(sort="colour")
+        store.pairs.select(sort="colour")
     with pytest.raises(InvalidArgument, match="unknown pair status"):
-        store.list_pairs(status="done")
+        store.pairs.select(PairFilter(status="done"))
 
 
 def test_next_pair_to_review_is_the_worst_quality_first(store):
     ids = _fill(store, 4)
     for pid, q in zip(ids, (0.05, 0.30, 0.10, 0.20)):
         _fake_fit(store, pid, q)
-    assert store.next_pair_to_review()["id"] == ids[1]
-    assert store.next_pair_to_review(after=ids[1])["id"] == ids[3]
-    store.add_reviews([ids[1]], "accept", reviewer="ana")
-    assert store.next_pair_to_review()["id"] == ids[3]
+    assert store.pairs.next_to_review()["id"] == ids[1]
+    assert store.pairs.next_to_review(after=ids[1])["id"] == ids[3]
+    store.reviews.add([ids[1]], "accept", reviewer="ana")
+    assert store.pairs.next_to_review()["id"] == ids[3]
     assert store.summary()["next_review"] == ids[3]
 
 
@@ -203,22 +206,22 @@ def test_reviews_keep_history_and_the_latest_wins(store):
     ids = _fill(store, 3)
     _fake_fit(store, ids[0], 0.1)
     _fake_fit(store, ids[1], 0.2)
-    store.add_reviews(ids[:2], "accept", reviewer="ana", note="looks right")
-    store.add_reviews([ids[0]], "reject", reviewer="bo", note="box too small")
-    assert store.get_pair(ids[0])["status"] == "rejected" and store.get_pair(ids[1])["status"] == "accepted"
-    history = store.list_reviews(ids[0])
+    store.reviews.add(ids[:2], "accept", reviewer="ana", note="looks right")
+    store.reviews.add([ids[0]], "reject", reviewer="bo", note="box too small")
+    assert store.pairs.get(ids[0])["status"] == "rejected" and store.pairs.get(ids[1])["status"] == "accepted"
+    history = store.reviews.select(ids[0])
     assert [r["decision"] for r in history] == ["reject", "accept"] and history[0]["reviewer"] == "bo"
-    assert store.get_pair(ids[0])["review"]["note"] == "box too small"
+    assert store.pairs.get(ids[0])["review"]["note"] == "box too small"
     # Accepting needs a fit; the whole call is refused and nothing is recorded.
     with pytest.raises(ConflictError, match="no fit to accept"):
-        store.add_reviews([ids[1], ids[2]], "accept", reviewer="ana")
-    assert len(store.list_reviews()) == 3
-    store.add_reviews([ids[2]], "reject", reviewer="ana")
-    assert store.get_pair(ids[2])["status"] == "rejected"
+        store.reviews.add([ids[1], ids[2]], "accept", reviewer="ana")
+    assert len(store.reviews.select()) == 3
+    store.reviews.add([ids[2]], "reject", reviewer="ana")
+    assert store.pairs.get(ids[2])["status"] == "rejected"
     with pytest.raises(PairNotFound):
-        store.add_reviews([999], "reject", reviewer="ana")
+        store.reviews.add([999], "reject", reviewer="ana")
     with pytest.raises(InvalidArgument):
-        store.add_reviews([ids[0]], "maybe", reviewer="ana")
+        store.reviews.add([ids[0]], "maybe", reviewer="ana")
 
 
 def test_summary_counts_and_means(store):
@@ -235,33 +238,33 @@ def test_summary_counts_and_means(store):
 
 def test_jobs_refuse_a_second_live_run_and_recover_a_dead_one(store):
     ids = _fill(store, 3)
-    job = store.start_job("label", {"x": 1})
+    job = store.jobs.start("label", {"x": 1})
     with pytest.raises(ProjectBusy, match="already running a label job"):
-        store.start_job("label", {})
-    fit = store.begin_fit(ids[0], job_id=job["id"], preset="fast")
-    assert store.get_pair(ids[0])["status"] == "labelling"
+        store.jobs.start("label", {})
+    fit = store.fits.begin(ids[0], job_id=job["id"], preset="fast")
+    assert store.pairs.get(ids[0])["status"] == "labelling"
     # Pretend the process died: a pid that cannot exist on this host.
     with store.write() as db:
         db.execute("UPDATE jobs SET pid = ? WHERE id = ?", [2**22 + 12345, job["id"]])
-    job2 = store.start_job("label", {})
-    assert store.get_job(job["id"])["state"] == "interrupted"
-    assert store.get_fit(fit["id"])["state"] == "interrupted"
-    assert store.get_pair(ids[0])["status"] == "new"
+    job2 = store.jobs.start("label", {})
+    assert store.jobs.get(job["id"])["state"] == "interrupted"
+    assert store.fits.get(fit["id"])["state"] == "interrupted"
+    assert store.pairs.get(ids[0])["status"] == "new"
     # A late result of the dead run's task is not recorded over the recovered state.
-    assert store.finish_fit(fit["id"], {"ok": True, "quality": 0.1}) is False
-    assert store.get_pair(ids[0])["status"] == "new" and store.get_pair(ids[0])["fit_id"] is None
-    store.request_cancel(job2["id"])
-    assert store.cancel_requested(job2["id"])
-    store.finish_job(job2["id"], "cancelled")
-    assert store.get_job(job2["id"])["state"] == "cancelled"
+    assert store.fits.finish(fit["id"], {"ok": True, "quality": 0.1}) is False
+    assert store.pairs.get(ids[0])["status"] == "new" and store.pairs.get(ids[0])["fit_id"] is None
+    store.jobs.request_cancel(job2["id"])
+    assert store.jobs.cancel_requested(job2["id"])
+    store.jobs.finish(job2["id"], "cancelled")
+    assert store.jobs.get(job2["id"])["state"] == "cancelled"
 
 
 def test_label_sets_are_created_once(store):
     ids = _fill(store, 1)
     fid = _fake_fit(store, ids[0], 0.1)
-    a = store.label_set(fit_id=fid, augment="paper", config={"x": 1.0}, seed=5, variants=3)
-    b = store.label_set(fit_id=fid, augment="paper", config={"x": 1.0}, seed=5, variants=3)
-    c = store.label_set(fit_id=fid, augment="paper", config={"x": 2.0}, seed=5, variants=3)
+    a = store.label_sets.ensure(fit_id=fid, augment="paper", config={"x": 1.0}, seed=5, variants=3)
+    b = store.label_sets.ensure(fit_id=fid, augment="paper", config={"x": 1.0}, seed=5, variants=3)
+    c = store.label_sets.ensure(fit_id=fid, augment="paper", config={"x": 2.0}, seed=5, variants=3)
     assert a["id"] == b["id"] != c["id"] and a["config"] == {"x": 1.0}
 
 
@@ -283,13 +286,13 @@ def test_readers_are_not_blocked_by_a_writer_and_writers_queue(tmp_path):
     t.start()
     assert entered.wait(5)
     # The reader sees the last committed state while the write is open.
-    assert {r["preset"] for r in reader.list_pairs()} == {"fast"}
+    assert {r["preset"] for r in reader.pairs.select()} == {"fast"}
     with pytest.raises(StoreBusy, match="locked by another writer"):
         with impatient.write() as db:
             db.execute("UPDATE pairs SET preset = 'nuscenes'")
     release.set()
     t.join()
-    assert {r["preset"] for r in reader.list_pairs()} == {"kitti"}
+    assert {r["preset"] for r in reader.pairs.select()} == {"kitti"}
     for s in (writer, reader, impatient):
         s.close()
 

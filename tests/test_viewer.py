@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from web_helpers import make_project, oracle_fit
 
-from app.viewer import (
+from app.web.viewer import (
     EPE_STOPS,
     LAYER_COLOURS,
     PM_STOPS,

@@ -35,29 +35,29 @@ def oracle_fit(sim, noise_m: float = 0.0, seed: int = 0):
         motion_prob=np.where(moving, 0.95, 0.1), kept=moving.copy(),
         box_points=np.bincount(point_box[point_box >= 0], minlength=K)[:K].astype(np.int64),
         point_box=point_box, flow=flow, loss_history=np.linspace(1.0, 0.2, 20).astype(np.float32),
-        config={"preset": "oracle"}, info={"pair": pair.name},
+        config={"preset": "oracle"}, info={"pair": pair.name}, ground1=pair.ground1.copy(),
     )
 
 
 def record_fit(store: Store, pair_id: int, sim, noise_m: float = 0.0) -> dict:
     """Record an oracle fit of pair ``pair_id`` as its current fit (files, quality, EPE); the fit row."""
-    from app.batch import PairResult
-    from app.batch import write_fit_files
+    from app.labelling import PairResult
+    from app.pair_io import write_fit_files
     from sfl_core.metrics import evaluation_mask, scene_flow_metrics
     from sfl_core.quality import label_quality
 
     pair = sim.pair
     fit = oracle_fit(sim, noise_m, seed=pair_id)
-    row = store.begin_fit(pair_id, job_id=None, preset="fast")
-    digest = write_fit_files(fit, pair.ground1, store.project_file(row["path"]), store.project_file(row["ground_path"]))
+    row = store.fits.begin(pair_id, job_id=None, preset="fast")
+    digest = write_fit_files(fit, store.project_file(row["path"]), store.project_file(row["ground_path"]))
     q = label_quality(pair.pc1, fit, pair.pc2, ground=pair.ground1)
     m = scene_flow_metrics(fit.flow, pair.flow, mask=evaluation_mask(pair.pc1, ground=pair.ground1))
-    store.finish_fit(row["id"], PairResult(
+    store.fits.finish(row["id"], PairResult(
         pair_id=pair_id, fit_id=row["id"], ok=True, config=fit.config, checksum=digest, final_loss=0.2,
         quality=q.quality, outlier_share=q.outlier_share, n_boxes=len(fit.boxes), n_kept=fit.n_kept,
         n_dynamic=int(fit.dynamic.sum()), epe3d=m["epe3d"], metrics=m, seconds=0.0, worker="test",
     ).to_dict())
-    return store.get_fit(row["id"])
+    return store.fits.get(row["id"])
 
 
 def make_project(projects_dir: Path, name: str = "demo", *, n_pairs: int = 3, labelled: int = 2,

@@ -31,17 +31,20 @@ from __future__ import annotations
 from sqlite_utils import Database
 from sqlite_utils.migrations import Migrations
 
+from .base import sql_in
+
 PAIR_STATUSES: tuple[str, ...] = ("new", "labelling", "labelled", "failed", "accepted", "rejected")
+FLOW_KINDS: tuple[str, ...] = ("gt", "ego-only", "pseudo", "none")
+"""What a pair's flow is (``sfl_core.types.FLOW_KINDS``): ground truth, ego-motion-only flow,
+someone's pseudo-labels, or no flow."""
+GT_FLOW_KINDS: tuple[str, ...] = ("gt", "ego-only")
+"""Flow kinds scored as ground truth (EPE is computed for these; ``sfl_core.types.GT_FLOW_KINDS``)."""
 FIT_STATES: tuple[str, ...] = ("running", "ok", "failed", "interrupted")
 DECISIONS: tuple[str, ...] = ("accept", "reject")
 JOB_KINDS: tuple[str, ...] = ("label", "export")
 JOB_STATES: tuple[str, ...] = ("running", "done", "failed", "cancelled", "interrupted")
 
 migrations = Migrations("sfl")
-
-
-def _in(values: tuple[str, ...]) -> str:
-    return "(" + ", ".join(f"'{v}'" for v in values) + ")"
 
 
 @migrations(name="0001_initial")
@@ -83,8 +86,8 @@ def m0001_initial(db: Database) -> None:
             name TEXT NOT NULL,
             pair_path TEXT,
             pair_format TEXT,
-            flow_kind TEXT NOT NULL DEFAULT 'none' CHECK (flow_kind IN ('gt', 'ego-only', 'pseudo', 'none')),
-            status TEXT NOT NULL DEFAULT 'new' CHECK (status IN {_in(PAIR_STATUSES)}),
+            flow_kind TEXT NOT NULL DEFAULT 'none' CHECK (flow_kind IN {sql_in(FLOW_KINDS)}),
+            status TEXT NOT NULL DEFAULT 'new' CHECK (status IN {sql_in(PAIR_STATUSES)}),
             preset TEXT NOT NULL,
             fit_id INTEGER REFERENCES fits(id),
             quality REAL,
@@ -97,8 +100,8 @@ def m0001_initial(db: Database) -> None:
         )""",
         f"""CREATE TABLE jobs (
             id INTEGER PRIMARY KEY,
-            kind TEXT NOT NULL CHECK (kind IN {_in(JOB_KINDS)}),
-            state TEXT NOT NULL CHECK (state IN {_in(JOB_STATES)}),
+            kind TEXT NOT NULL CHECK (kind IN {sql_in(JOB_KINDS)}),
+            state TEXT NOT NULL CHECK (state IN {sql_in(JOB_STATES)}),
             params TEXT NOT NULL DEFAULT '{{}}',
             total INTEGER NOT NULL DEFAULT 0,
             done INTEGER NOT NULL DEFAULT 0,
@@ -115,7 +118,7 @@ def m0001_initial(db: Database) -> None:
             id INTEGER PRIMARY KEY,
             pair_id INTEGER NOT NULL REFERENCES pairs(id),
             job_id INTEGER REFERENCES jobs(id),
-            state TEXT NOT NULL CHECK (state IN {_in(FIT_STATES)}),
+            state TEXT NOT NULL CHECK (state IN {sql_in(FIT_STATES)}),
             prev_status TEXT NOT NULL,
             preset TEXT NOT NULL,
             config TEXT,
@@ -153,7 +156,7 @@ def m0001_initial(db: Database) -> None:
             id INTEGER PRIMARY KEY,
             pair_id INTEGER NOT NULL REFERENCES pairs(id),
             fit_id INTEGER REFERENCES fits(id),
-            decision TEXT NOT NULL CHECK (decision IN {_in(DECISIONS)}),
+            decision TEXT NOT NULL CHECK (decision IN {sql_in(DECISIONS)}),
             reviewer TEXT NOT NULL,
             note TEXT NOT NULL DEFAULT '',
             created_at TEXT NOT NULL

@@ -1,7 +1,7 @@
 """Request and response models of the JSON API (what /docs shows).
 
-Read models mirror the store's rows (:mod:`app.store.db` documents every key); extra keys the
-store adds later pass through unchanged.
+Read models mirror the store's rows (the table modules of :mod:`app.store` document every key);
+extra keys the store adds later pass through unchanged.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ class NextPair(BaseModel):
 
 
 class JobPublic(_Row):
-    """A job row plus what the page shows (see :meth:`app.jobs.WebJobs.describe`)."""
+    """A job row plus what the page shows (see :meth:`app.web.jobs.WebJobs.describe`)."""
 
     id: int
     kind: str

@@ -1,4 +1,5 @@
-"""What the routes share: the server's state (projects, viewer, jobs) and one store per request.
+"""What one running web tool holds: its settings, the projects it serves, the 3D viewer and the
+background jobs.
 
 Projects are addressed by bare name only: the folders of ``settings.project_paths`` by their folder
 name, then ``settings.projects_dir/NAME``. A name is checked before it touches the filesystem
@@ -9,19 +10,17 @@ from __future__ import annotations
 
 import threading
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Iterator
+from typing import TYPE_CHECKING
 
-from fastapi import Depends, Path as PathParam, Request
-
+from app.errors import InvalidArgument, ProjectNotFound, ViewerOff
 from app.projects import check_project_name, project_dir_for_name
-from app.settings import Settings
-from app.store import DB_NAME, InvalidArgument, ProjectNotFound, Store
+from app.store import DB_NAME, Store
 
-from .errors import ViewerOff
+from .settings import Settings
 
 if TYPE_CHECKING:
-    from app.jobs import WebJobs
-    from app.viewer import Viewer
+    from .jobs import WebJobs
+    from .viewer import Viewer
 
 
 class ProjectRegistry:
@@ -69,7 +68,7 @@ class WebState:
     """Everything one running web tool holds: settings, projects, the viewer, the jobs runner."""
 
     def __init__(self, settings: Settings) -> None:
-        from app.jobs import WebJobs
+        from .jobs import WebJobs
 
         self.settings = settings
         self.projects = ProjectRegistry(settings.projects_dir, settings.project_paths)
@@ -80,7 +79,7 @@ class WebState:
     def start(self) -> None:
         """Start the viewer (when enabled)."""
         if self.settings.viewer:
-            from app.viewer import Viewer
+            from .viewer import Viewer
 
             s = self.settings
             self.viewer = Viewer(host=s.host, port=s.viser_port, max_points=s.max_cloud_points,
@@ -105,24 +104,3 @@ class WebState:
         if self.viewer is None:
             raise ViewerOff("the 3D viewer is not running (the server was started with the viewer off)")
         return self.viewer
-
-
-def get_state(request: Request) -> WebState:
-    """The app's :class:`WebState` (set up by the lifespan)."""
-    return request.app.state.web
-
-
-def get_store(
-    state: Annotated[WebState, Depends(get_state)],
-    project: Annotated[str, PathParam(description="Project name (a folder name, no path).")],
-) -> Iterator[Store]:
-    """One store connection per request on the project named in the path; closed afterwards."""
-    store = state.open_store(project)
-    try:
-        yield store
-    finally:
-        store.close()
-
-
-StateDep = Annotated[WebState, Depends(get_state)]
-StoreDep = Annotated[Store, Depends(get_store)]

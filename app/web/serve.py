@@ -8,7 +8,8 @@ from pathlib import Path
 from typing import Sequence
 from urllib.parse import quote
 
-from app.store import DB_NAME, InvalidArgument, ProjectNotFound
+from app.errors import InvalidArgument, ProjectNotFound
+from app.store import DB_NAME
 
 
 def _display_host(host: str) -> str:
@@ -55,8 +56,8 @@ def serve(
     """
     import uvicorn
 
-    from app.main import create_app
-    from app.settings import Settings
+    from app.web.main import create_app
+    from app.web.settings import Settings
 
     paths = [Path(p) for p in project_paths]
     for p in paths:

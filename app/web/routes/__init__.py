@@ -1,4 +1,4 @@
-"""The JSON API, one router per resource, and the HTML pages (see :func:`app.main.create_app`)."""
+"""The JSON API, one router per resource, and the HTML pages (see :func:`app.web.main.create_app`)."""
 
 from . import exports, fits, jobs, label_sets, pages, pairs, projects, reviews, viewer
 

@@ -22,14 +22,14 @@ def read_jobs(store: StoreDep, state: StateDep,
                                    Query(alias="state")] = None,
               limit: Annotated[int, Query(ge=1, le=1000)] = 50) -> dict:
     """The latest jobs, newest first (``state=running`` for the ones in progress)."""
-    jobs = [j for j in store.list_jobs(limit=limit) if job_state is None or j["state"] == job_state]
+    jobs = [j for j in store.jobs.select(limit=limit) if job_state is None or j["state"] == job_state]
     return {"jobs": [state.jobs.describe(store, j) for j in jobs]}
 
 
 @router.get("/{job_id}", response_model=JobPublic)
 def read_job(store: StoreDep, state: StateDep, job_id: JobId) -> dict:
     """One job with its progress (0-1) and, while this server runs it, live figures."""
-    return state.jobs.describe(store, store.get_job(job_id))
+    return state.jobs.describe(store, store.jobs.get(job_id))
 
 
 @router.post("/label", status_code=202, response_model=JobPublic)

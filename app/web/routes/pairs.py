@@ -7,8 +7,7 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, Path, Query
 
-from app.queries import pair_page
-from app.store import SORT_KEYS
+from app.store import SORT_KEYS, PairFilter
 
 from .deps import StateDep, StoreDep
 from .errors import ERROR_RESPONSES
@@ -37,9 +36,9 @@ def read_pairs(
 ) -> dict:
     """One page of pairs. Quality is a mean distance in metres (lower is better), so
     ``sort=quality&desc=true`` lists the worst first; rows without a value come last."""
-    rows, total = pair_page(store, status=status, sort=sort, descending=desc, limit=limit, offset=offset,
-                            has_gt=has_gt, quality_min=quality_min, quality_max=quality_max, epe_min=epe_min,
-                            epe_max=epe_max, name=q)
+    where = PairFilter(status=status or None, has_gt=has_gt, quality_min=quality_min, quality_max=quality_max,
+                       epe_min=epe_min, epe_max=epe_max, name=q)
+    rows, total = store.pairs.page(where, sort=sort, descending=desc, limit=limit, offset=offset)
     return {"items": rows, "total": total, "limit": limit, "offset": offset, "sort": sort, "desc": desc}
 
 
@@ -47,21 +46,21 @@ def read_pairs(
 def read_next_pair(store: StoreDep, after: Annotated[int | None, Query(ge=1)] = None) -> dict:
     """The labelled, unreviewed pair with the worst quality score (pairs whose score could not be
     computed first), skipping ``after`` (the pair on screen)."""
-    return {"pair": store.next_pair_to_review(after=after)}
+    return {"pair": store.pairs.next_to_review(after=after)}
 
 
 @router.get("/{pair_id}")
 def read_pair(store: StoreDep, pair_id: PairId) -> dict:
     """One pair with its two frames, current fit (with GT metrics when the pair has ground truth)
     and latest review."""
-    return store.get_pair(pair_id)
+    return store.pairs.get(pair_id)
 
 
 @router.post("/{pair_id}/view")
 def view_pair(store: StoreDep, state: StateDep, pair_id: PairId) -> dict:
     """Show the pair in the 3D view (every browser tab on the viewer follows): ``{"nodes",
     "seconds", "preview", "viewer"}``."""
-    from app.viewer import load_pair_scene
+    from app.web.viewer import load_pair_scene
 
     viewer = state.need_viewer()
     drawn = viewer.show_pair(load_pair_scene(store, pair_id))

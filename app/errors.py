@@ -1,8 +1,11 @@
-"""Every error the project store, the importer, the batch runner and the exporter raise on purpose.
+"""Every error ``app`` raises on purpose, and the one table that says how each one ends.
 
-Each carries one sentence for a person (``str(exc)``). The web tool maps them to HTTP statuses by
-class: :class:`NotFoundError` -> 404, :class:`InvalidArgument` -> 422, :class:`ProjectBusy` and
-:class:`ConflictError` -> 409, :class:`DiskFullError` -> 507, other :class:`StoreError` -> 500.
+Each error carries one sentence for a person (``str(exc)``). :data:`ERROR_TABLE` maps the classes
+to the exit code of the ``sfl`` command line and to the HTTP status of the web tool, so the two
+front ends cannot disagree: :func:`exit_code` and :func:`http_status` read it (first matching row
+wins, so subclasses come before their bases).
+
+Importing this module imports nothing beyond the standard library.
 """
 
 from __future__ import annotations
@@ -91,6 +94,14 @@ class ProjectBusy(ConflictError):
     """Another process is labelling (or exporting) this project right now."""
 
 
+class FileChanged(ConflictError):
+    """A source file differs from the one registered at import (checksum mismatch)."""
+
+
+class ViewerOff(ConflictError):
+    """The request needs the 3D viewer, which this server was started without."""
+
+
 class StoreBusy(StoreError):
     """The database stayed locked by another writer for longer than the busy timeout."""
 
@@ -111,12 +122,64 @@ class ExportError(StoreError):
     """An export could not be written; nothing was left half-written."""
 
 
-class FileChanged(ConflictError):
-    """A source file differs from the one registered at import (checksum mismatch)."""
+class ExecutorError(StoreError):
+    """The executor of a label run could not be started (e.g. the Dask scheduler is unreachable)."""
+
+
+class JobCancelled(KeyboardInterrupt):
+    """Raised inside a job's progress hook when the user cancelled it: an interrupt, so library
+    calls record the job as cancelled and clean up as they do for Ctrl-C."""
+
+
+ERROR_TABLE: tuple[tuple[type[BaseException], int, int], ...] = (
+    # (class, exit code of the CLI, HTTP status)
+    (NotFoundError, 2, 404),
+    (FileNotFoundError, 2, 404),
+    (InvalidArgument, 2, 422),
+    (ConflictError, 1, 409),
+    (ExportError, 1, 409),
+    (DiskFullError, 1, 507),
+    (StoreBusy, 1, 503),
+    (StorePermissionError, 1, 403),
+    (ValueError, 2, 422),
+    (StoreError, 1, 500),
+)
+"""How each error ends: exit code 2 means bad arguments or an unknown project or pair, 1 that
+the project's state or the machine refused; the HTTP statuses follow the same split."""
+
+USER_ERRORS: tuple[type[BaseException], ...] = (StoreError, ValueError, FileNotFoundError)
+"""The errors a front end shows as one sentence (anything else is a bug and is logged)."""
+
+
+def _row(exc: BaseException) -> tuple[int, int]:
+    for cls, code, status in ERROR_TABLE:
+        if isinstance(exc, cls):
+            return code, status
+    return 1, 500
+
+
+def exit_code(exc: BaseException) -> int:
+    """The ``sfl`` exit code for ``exc`` (:data:`ERROR_TABLE`; 1 for anything not in it)."""
+    return _row(exc)[0]
+
+
+def http_status(exc: BaseException) -> int:
+    """The HTTP status for ``exc`` (:data:`ERROR_TABLE`; 500 for anything not in it)."""
+    return _row(exc)[1]
 
 
 _DISK_FULL = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
 _NO_PERMISSION = {errno.EACCES, errno.EPERM, errno.EROFS}
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """Whether ``exc`` is an ``OSError`` saying the disk (or quota) is full."""
+    return isinstance(exc, OSError) and exc.errno in _DISK_FULL
+
+
+def is_permission_denied(exc: BaseException) -> bool:
+    """Whether ``exc`` is an ``OSError`` saying a file or folder may not be read or written."""
+    return isinstance(exc, PermissionError) or (isinstance(exc, OSError) and exc.errno in _NO_PERMISSION)
 
 
 def os_error(exc: OSError, doing: str) -> StoreError | None:
@@ -126,8 +189,8 @@ def os_error(exc: OSError, doing: str) -> StoreError | None:
     errors, which the caller re-raises or reports as they are.
     """
     where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
-    if exc.errno in _DISK_FULL:
+    if is_disk_full(exc):
         return DiskFullError(f"disk full while {doing}{where}: free some space or choose another location")
-    if exc.errno in _NO_PERMISSION or isinstance(exc, PermissionError):
+    if is_permission_denied(exc):
         return StorePermissionError(f"permission denied while {doing}{where}: check that the folder is writable")
     return None

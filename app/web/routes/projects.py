@@ -18,7 +18,7 @@ def read_projects(state: StateDep) -> dict:
     out = []
     for name in state.projects.names():
         with Store.open(state.projects.path(name)) as store:
-            counts = store.status_counts()
+            counts = store.pairs.status_counts()
             out.append({"name": name, "path": str(store.root.resolve()), "pairs": sum(counts.values()), "counts": counts})
     return {"projects": out}
 

@@ -16,13 +16,13 @@ router = APIRouter(prefix="/api/projects/{project}/exports", tags=["exports"], r
 @router.get("")
 def read_exports(store: StoreDep) -> dict:
     """Every export of the project, newest first."""
-    return {"exports": store.list_exports()}
+    return {"exports": store.exports.select()}
 
 
 @router.get("/{export_id}")
 def read_export(store: StoreDep, export_id: Annotated[int, Path(ge=1, le=2**62)]) -> dict:
     """One export: where, which format and options, how many pairs and samples, manifest checksum."""
-    return store.get_export(export_id)
+    return store.exports.get(export_id)
 
 
 @router.post("", status_code=202, response_model=JobPublic)

@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Path, Query
 
-from app.store import FitNotFound
+from app.errors import FitNotFound
 
 from .deps import StateDep, StoreDep
 from .errors import ERROR_RESPONSES
@@ -21,7 +21,7 @@ FitId = Annotated[int, Path(ge=1, le=2**62)]
 @router.get("")
 def read_fits(store: StoreDep, pair_id: PairId) -> dict:
     """Every fit of the pair, newest first: ``{"fits": [...]}``."""
-    return {"fits": store.list_fits(pair_id)}
+    return {"fits": store.fits.select(pair_id)}
 
 
 @router.get("/{fit_id}")
@@ -29,7 +29,7 @@ def read_fit(store: StoreDep, pair_id: PairId, fit_id: FitId,
              arrays: Annotated[bool, Query(description="Include boxes, P_M, ego_T and the loss history.")] = True) -> dict:
     """One fit row; with ``arrays``, ``summary`` holds its boxes ``(K,7)``, ``motion_prob``,
     ``kept``, ``box_points``, ``ego_T`` and ``loss_history`` read from the fit file."""
-    fit = store.get_fit(fit_id)
+    fit = store.fits.get(fit_id)
     if fit["pair_id"] != pair_id:
         raise FitNotFound(fit_id, f"pair {pair_id}")
     fit["summary"] = None

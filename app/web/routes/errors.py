@@ -1,8 +1,9 @@
 """One JSON error shape for every error the web tool returns: ``{"ok": false, "error": "...", "status": N}``.
 
-Store errors map to statuses by class (see :mod:`app.store.errors`): not found -> 404, invalid
-argument -> 422, conflict / busy project -> 409, disk full -> 507, database locked -> 503. Request
-validation errors become one sentence naming the field (422), so bad input never ends in a 500.
+Errors raised on purpose map to statuses by class through :data:`app.errors.ERROR_TABLE` (the
+table the command line's exit codes come from): not found -> 404, invalid argument -> 422,
+conflict / busy project -> 409, disk full -> 507, database locked -> 503. Request validation
+errors become one sentence naming the field (422), so bad input never ends in a 500.
 """
 
 from __future__ import annotations
@@ -15,16 +16,7 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from app.store.errors import (
-    ConflictError,
-    DiskFullError,
-    ExportError,
-    InvalidArgument,
-    NotFoundError,
-    StoreBusy,
-    StoreError,
-    StorePermissionError,
-)
+from app.errors import USER_ERRORS, http_status
 
 log = logging.getLogger("sfl.web")
 
@@ -44,30 +36,9 @@ ERROR_RESPONSES = {code: {"model": ErrorBody} for code in (404, 409, 422)}
 """The ``responses=`` entry of routers, so /docs shows the error shape."""
 
 
-class ViewerOff(ConflictError):
-    """The route needs the 3D viewer, which this server was started without."""
-
-
 def error_response(status: int, message: str) -> JSONResponse:
     """The one error shape, as a response."""
     return JSONResponse({"ok": False, "error": message, "status": status}, status_code=status)
-
-
-def status_for(exc: BaseException) -> int:
-    """HTTP status of an error raised on purpose by the store, the jobs or the viewer."""
-    if isinstance(exc, NotFoundError) or isinstance(exc, FileNotFoundError):
-        return 404
-    if isinstance(exc, (InvalidArgument, ValueError)):
-        return 422
-    if isinstance(exc, (ConflictError, ExportError)):
-        return 409
-    if isinstance(exc, DiskFullError):
-        return 507
-    if isinstance(exc, StoreBusy):
-        return 503
-    if isinstance(exc, StorePermissionError):
-        return 403
-    return 500
 
 
 def _field(loc: tuple) -> str:
@@ -105,20 +76,14 @@ def install_error_handlers(app: FastAPI) -> None:
     async def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
         return error_response(422, validation_message(exc))
 
-    @app.exception_handler(StoreError)
-    async def store_error(request: Request, exc: StoreError) -> JSONResponse:
-        status = status_for(exc)
+    async def user_error(request: Request, exc: Exception) -> JSONResponse:
+        status = http_status(exc)
         if status == 500:
-            log.error("store error on %s %s: %s", request.method, request.url.path, exc)
+            log.error("error on %s %s: %s", request.method, request.url.path, exc)
         return error_response(status, str(exc))
 
-    @app.exception_handler(ValueError)
-    async def value_error(request: Request, exc: ValueError) -> JSONResponse:
-        return error_response(422, str(exc))
-
-    @app.exception_handler(FileNotFoundError)
-    async def missing_file(request: Request, exc: FileNotFoundError) -> JSONResponse:
-        return error_response(404, str(exc))
+    for cls in USER_ERRORS:
+        app.add_exception_handler(cls, user_error)
 
     @app.exception_handler(Exception)
     async def internal(request: Request, exc: Exception) -> JSONResponse:

@@ -4,9 +4,9 @@ Three kinds, each a row in the project's ``jobs`` table (so the browser finds th
 reload, and ``sfl status`` sees them):
 
 - ``label`` ("auto-label pending"): :func:`app.batch.label_project` on a process pool (or inline).
-- ``optimise`` (one pair, "Re-optimise"): :func:`optimise_pair` in this process, streaming boxes,
-  motion probabilities and the warped cloud to the 3D viewer through the optimiser's ``on_step``
-  hook. Recorded as a ``label`` job of one pair with ``params.task = "optimise"``, so it is
+- ``optimise`` (one pair, "Re-optimise"): :func:`optimise_pair` in this process (the labelling
+  step :func:`app.labelling.label_pair`), streaming boxes, motion probabilities and the warped
+  cloud to the 3D viewer through the optimiser's ``on_step`` hook. Recorded as a ``label`` job of one pair with ``params.task = "optimise"``, so it is
   exclusive with batch runs on the same project.
 - ``export`` ("export approved"): :func:`app.export.export_project` into ``PROJECT/exports/NAME``.
 
@@ -17,20 +17,26 @@ Cancel sets the store's ``cancel_requested`` flag (batch runs poll it) and this 
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
-from app.queries import job_started_after, newest_job_id, set_job_done
-from app.store import Store
-from app.store.errors import ConflictError, ExportError, InvalidArgument, StoreError
+from app.errors import (
+    ConflictError,
+    ExportError,
+    InvalidArgument,
+    JobCancelled,
+    StoreError,
+)
+from app.labelling import LabelTask, check_preset, label_pair
+from app.store import PairFilter, Store
 
 if TYPE_CHECKING:
     from app.export import ExportOptions
-    from app.routes.deps import WebState
+
+    from .state import WebState
 
 log = logging.getLogger("sfl.web")
 
@@ -41,69 +47,6 @@ HEARTBEAT_S = 1.0
 LIVE_STEP_EVERY = 2
 """Optimiser iterations between two observer calls of a web optimisation (the viewer draws the
 latest at its own rate)."""
-
-
-class JobCancelled(KeyboardInterrupt):
-    """Raised inside a job's progress hook when the user cancelled it (an interrupt, so the library
-    calls record the job as cancelled and clean up as they do for Ctrl-C)."""
-
-
-def _fit_result(store: Store, inputs: dict, fit_row: dict, preset: str, iterations: int | None,
-                on_step, step_every: int) -> dict:
-    """Fit one pair and write its files; a :class:`app.batch.PairResult` dict (failures included,
-    as the batch runner records them). :class:`JobCancelled` passes through."""
-    import math
-    import socket
-    import traceback
-
-    from app.batch import PairResult, inputs_from_store, load_inputs, write_fit_files
-    from app.store import software_version
-
-    def finite(x):
-        return float(x) if x is not None and math.isfinite(float(x)) else None
-
-    t0 = time.perf_counter()
-    worker = f"{socket.gethostname()}:{os.getpid()}"
-    stage, config = "input", None
-    try:
-        pair = load_inputs(inputs["kind"], inputs["name"], inputs["pair_path"], inputs["pair_format"],
-                           inputs_from_store(inputs))
-        stage = "fit"
-        from sfl_core.labeller.config import resolve_labeller_config
-        from sfl_core.metrics import evaluation_mask, scene_flow_metrics
-        from sfl_core.pipeline import estimate
-        from sfl_core.preprocess import preprocess
-        from sfl_core.quality import label_quality
-
-        cfg = resolve_labeller_config(preset)
-        if iterations is not None:
-            cfg = replace(cfg, optimize=replace(cfg.optimize, iterations=int(iterations)))
-        config = cfg.to_dict()
-        prepared = preprocess(pair, cfg.preprocess)
-        fit = estimate(pair, cfg, prepared=prepared, on_step=on_step, step_every=step_every)
-        report = label_quality(pair.pc1, fit, pair.pc2, ground=prepared.ground1)
-        metrics = None
-        if pair.has_gt:
-            mask = evaluation_mask(pair.pc1, ground=pair.ground1)
-            classes = pair.classes if pair.dynamic is not None else None
-            metrics = scene_flow_metrics(fit.flow, pair.flow, mask=mask, dynamic=pair.dynamic, classes=classes)
-        stage = "write"
-        digest = write_fit_files(fit, prepared.ground1, store.project_file(fit_row["path"]),
-                                 store.project_file(fit_row["ground_path"]))
-    except Exception as exc:  # recorded on the pair like a failed batch task; the server goes on
-        doing = {"input": "reading the pair", "fit": "fitting", "write": "writing the fit"}[stage]
-        message = str(exc) if isinstance(exc, (ValueError, OSError, StoreError)) else f"{type(exc).__name__}: {exc}"
-        return PairResult(pair_id=inputs["pair_id"], fit_id=fit_row["id"], ok=False, error=f"{doing} failed: {message}",
-                          error_kind=stage, error_detail=traceback.format_exc(limit=8), config=config,
-                          seconds=time.perf_counter() - t0, worker=worker, software_version=software_version()).to_dict()
-    return PairResult(
-        pair_id=inputs["pair_id"], fit_id=fit_row["id"], ok=True, config=config, checksum=digest,
-        final_loss=finite(fit.final_loss), quality=finite(report.quality), outlier_share=finite(report.outlier_share),
-        n_boxes=int(len(fit.boxes)), n_kept=fit.n_kept, n_dynamic=int(fit.dynamic.sum()),
-        epe3d=finite(metrics["epe3d"]) if metrics else None,
-        metrics={k: finite(v) for k, v in metrics.items()} if metrics else None,
-        seconds=time.perf_counter() - t0, worker=worker, software_version=software_version(),
-    ).to_dict()
 
 
 def optimise_pair(
@@ -126,31 +69,27 @@ def optimise_pair(
     :class:`ProjectBusy` while another label run is alive, :class:`ConflictError` when the pair
     is being labelled. Returns the new fit row (state ``ok`` or ``failed``).
     """
-    from app.batch import labeller_preset_names
-
-    inputs = store.pair_inputs(pair_id)
-    preset = preset or inputs["preset"]
-    if preset not in labeller_preset_names():
-        raise InvalidArgument(f"unknown labeller preset {preset!r}; choose from {', '.join(labeller_preset_names())}")
-    job = store.start_job("label", {"task": "optimise", "pairs": [int(pair_id)], "preset": preset,
-                                    "iterations": iterations, "redo": True, "engine": "web"})
-    fit_row = None
+    source = store.pairs.source(pair_id)
+    preset = check_preset(preset or source.preset)
+    job = store.jobs.start("label", {"task": "optimise", "pairs": [int(pair_id)], "preset": preset,
+                                     "iterations": iterations, "redo": True, "engine": "web"})
     try:
-        store.update_job(job["id"], total=1, message="starting")
+        store.jobs.update(job["id"], total=1, message="starting")
         if on_job is not None:
             on_job(job)
-        fit_row = store.begin_fit(pair_id, job_id=job["id"], preset=preset)
-        result = _fit_result(store, inputs, fit_row, preset, iterations, on_step, step_every)
-        store.finish_fit(fit_row["id"], result)
+        fit_row = store.fits.begin(pair_id, job_id=job["id"], preset=preset)
+        task = LabelTask.for_fit(store, fit_row, source, iterations=iterations, threads=None)
+        result = label_pair(task, on_step=on_step, step_every=step_every).to_dict()
+        store.fits.finish(fit_row["id"], result)
     except JobCancelled:
-        store.finish_job(job["id"], "cancelled", "cancelled from the web tool; the pair keeps its earlier fit")
+        store.jobs.finish(job["id"], "cancelled", "cancelled from the web tool; the pair keeps its earlier fit")
         raise
     except BaseException as exc:
-        store.finish_job(job["id"], "failed", f"{type(exc).__name__}: {exc}")
+        store.jobs.finish(job["id"], "failed", f"{type(exc).__name__}: {exc}")
         raise
-    store.finish_job(job["id"], "done" if result["ok"] else "failed",
-                     "re-optimised" if result["ok"] else result["error"])
-    return store.get_fit(fit_row["id"])
+    store.jobs.finish(job["id"], "done" if result["ok"] else "failed",
+                      "re-optimised" if result["ok"] else result["error"])
+    return store.fits.get(fit_row["id"])
 
 
 @dataclass
@@ -193,7 +132,7 @@ class WebJobs:
 
     def _spawn_locked(self, project: str, root: Path, task: str, store_kind: str, body, pair_id) -> dict:
         with Store.open(root) as store:
-            before = newest_job_id(store)
+            before = store.jobs.newest_id()
         run = _Run(root=root, task=task, pair_id=pair_id, before=before)
 
         def main() -> None:
@@ -218,12 +157,12 @@ class WebJobs:
             with Store.open(root) as store:
                 deadline = time.monotonic() + 30.0
                 while True:
-                    job_id = run.job_id or job_started_after(store, before, store_kind)
+                    job_id = run.job_id or store.jobs.started_after(before, store_kind)
                     if job_id is not None:
                         run.job_id = job_id
                         with self._lock:
                             self._runs[self._key(root, job_id)] = run
-                        return self.describe(store, store.get_job(job_id))
+                        return self.describe(store, store.jobs.get(job_id))
                     if run.finished.is_set():
                         raise run.error or StoreError(f"the {task} job ended before it was recorded")
                     if time.monotonic() > deadline:
@@ -236,13 +175,13 @@ class WebJobs:
     def start_label(self, project: str, *, preset: str | None = None, pair_ids: list[int] | None = None,
                     redo: bool = False) -> dict:
         """Start "auto-label pending" (or the given pairs) on project ``project``; its job row."""
-        from app.batch import label_project, labeller_preset_names
+        from app.batch import label_project
 
-        if preset is not None and preset not in labeller_preset_names():
-            raise InvalidArgument(f"unknown labeller preset {preset!r}; choose from {', '.join(labeller_preset_names())}")
+        if preset is not None:
+            check_preset(preset)
         s = self.state.settings
         with self.state.open_store(project) as store:
-            todo, _ = store.pairs_to_label(pair_ids=pair_ids, redo=redo)
+            todo, _ = store.pairs.to_label(pair_ids=pair_ids, redo=redo)
 
         def body(run: _Run) -> None:
             with Store.open(run.root) as store:
@@ -255,7 +194,7 @@ class WebJobs:
                        iterations: int | None = None, stream: bool = True) -> dict:
         """Start re-optimising one pair, streamed to the viewer when it shows that pair; its job row."""
         with self.state.open_store(project) as store:
-            row = store.get_pair(pair_id)
+            row = store.pairs.get(pair_id)
             if row["status"] == "labelling":
                 raise ConflictError(f"pair {pair_id} is being labelled right now; wait for that run to finish")
         total = iterations or _preset_iterations(preset or row["preset"])
@@ -283,7 +222,7 @@ class WebJobs:
                     now = time.monotonic()
                     if now - last_beat[0] > HEARTBEAT_S and run.job_id is not None:
                         last_beat[0] = now
-                        store.update_job(run.job_id, message=f"iteration {it + 1}" + (f"/{total}" if total else "")
+                        store.jobs.update(run.job_id, message=f"iteration {it + 1}" + (f"/{total}" if total else "")
                                          + f", loss {float(step['loss']):.4g}")
 
                 message = "optimisation stopped"
@@ -302,7 +241,7 @@ class WebJobs:
                         run.live["updates"] = len(session.draws)
                         session.close(message)
                 if viewer is not None and viewer.shows(project, pair_id):
-                    from app.viewer import load_pair_scene
+                    from .viewer import load_pair_scene
 
                     viewer.show_pair(load_pair_scene(store, pair_id))
                     viewer.end_live(message)
@@ -329,7 +268,7 @@ class WebJobs:
         out = inside_project(root, Path(EXPORTS_DIR) / name)
         statuses = ["accepted"] if options.approved_only else ["labelled", "accepted"]
         with Store.open(root) as store:
-            if store.count_pairs(status=statuses) == 0:
+            if store.pairs.count(PairFilter(status=statuses)) == 0:
                 which = "accepted" if options.approved_only else "labelled or accepted"
                 raise ConflictError(f"project {store.name} has no {which} pairs to export"
                                     + (" (accept some first)" if options.approved_only else ""))
@@ -345,17 +284,17 @@ class WebJobs:
             with Store.open(run.root) as store:
                 def progress(event: dict) -> None:
                     if run.job_id is None:
-                        run.job_id = job_started_after(store, run.before, "export")
+                        run.job_id = store.jobs.started_after(run.before, "export")
                     run.live.update(done=event["done"], total=event["total"])
                     if run.job_id is not None:
-                        set_job_done(store, run.job_id, event["done"])
-                        if run.cancel.is_set() or store.cancel_requested(run.job_id):
+                        store.jobs.update(run.job_id, done=event["done"])
+                        if run.cancel.is_set() or store.jobs.cancel_requested(run.job_id):
                             raise JobCancelled()
 
                 report = export_project(store, out, options, overwrite=overwrite, on_progress=progress)
                 run.live.update(export_id=report.export_id, path=report.path, n_samples=report.n_samples)
                 if run.job_id is not None:
-                    set_job_done(store, run.job_id, report.n_pairs)
+                    store.jobs.update(run.job_id, done=report.n_pairs)
 
         return self._spawn(project, "export", "export", body)
 
@@ -392,15 +331,15 @@ class WebJobs:
 
     def cancel(self, store: Store, job_id: int) -> dict:
         """Ask job ``job_id`` to stop (:class:`ConflictError` when it is not running); its row."""
-        job = store.get_job(job_id)
+        job = store.jobs.get(job_id)
         if job["state"] != "running":
             raise ConflictError(f"job {job_id} is not running (it is {job['state']})")
-        store.request_cancel(job_id)
+        store.jobs.request_cancel(job_id)
         with self._lock:
             run = self._runs.get(self._key(store.root, job_id))
         if run is not None:
             run.cancel.set()
-        return self.describe(store, store.get_job(job_id))
+        return self.describe(store, store.jobs.get(job_id))
 
     def wait(self, root: Path, job_id: int, timeout: float = 60.0) -> bool:
         """Wait until this server's thread for job ``job_id`` has ended; False on timeout."""
@@ -418,7 +357,7 @@ class WebJobs:
                 if run.job_id is not None:
                     try:
                         with Store.open(run.root) as store:
-                            store.request_cancel(run.job_id)
+                            store.jobs.request_cancel(run.job_id)
                     except StoreError:
                         pass
         deadline = time.monotonic() + timeout

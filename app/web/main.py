@@ -8,19 +8,20 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
-from app.routes import ROUTERS
-from app.routes.deps import WebState
-from app.routes.errors import install_error_handlers
-from app.routes.pages import STATIC_DIR
-from app.settings import Settings
 from app.store import software_version
+
+from .routes import ROUTERS
+from .routes.errors import install_error_handlers
+from .routes.pages import STATIC_DIR
+from .settings import Settings
+from .state import WebState
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The web tool for ``settings`` (default: :class:`Settings` from ``SFL_*`` variables).
 
     Run it with one uvicorn worker and no reload (each copy would start its own viewer); see
-    :func:`app.serve.serve`.
+    :func:`app.web.serve.serve`.
     """
     settings = settings or Settings()
 

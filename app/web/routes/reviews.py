@@ -19,8 +19,8 @@ PairId = Annotated[int, Path(ge=1, le=2**62)]
 @router.get("/pairs/{pair_id}/reviews")
 def read_pair_reviews(store: StoreDep, pair_id: PairId) -> dict:
     """Every review of the pair, newest first (the latest one is the decision in force)."""
-    store.get_pair(pair_id)
-    return {"reviews": store.list_reviews(pair_id)}
+    store.pairs.get(pair_id)
+    return {"reviews": store.reviews.select(pair_id)}
 
 
 @router.post("/pairs/{pair_id}/reviews", status_code=201)
@@ -28,17 +28,17 @@ def create_review(store: StoreDep, pair_id: PairId, body: ReviewCreate) -> dict:
     """Accept or reject the pair, saved at once: ``{"review", "pair", "next"}`` where ``next`` is
     the pair to review next (worst quality first) or None. 409 when accepting a pair without a fit
     or one being labelled."""
-    review = store.add_reviews([pair_id], body.decision, reviewer=body.reviewer, note=body.note)[0]
-    return {"review": review, "pair": store.get_pair(pair_id), "next": store.next_pair_to_review(after=pair_id)}
+    review = store.reviews.add([pair_id], body.decision, reviewer=body.reviewer, note=body.note)[0]
+    return {"review": review, "pair": store.pairs.get(pair_id), "next": store.pairs.next_to_review(after=pair_id)}
 
 
 @router.get("/reviews")
 def read_reviews(store: StoreDep, limit: Annotated[int, Query(ge=1, le=10_000)] = 100) -> dict:
     """The latest reviews of the project, newest first."""
-    return {"reviews": store.list_reviews(limit=limit)}
+    return {"reviews": store.reviews.select(limit=limit)}
 
 
 @router.post("/reviews", status_code=201)
 def create_reviews(store: StoreDep, body: BulkReviewCreate) -> dict:
     """One decision for several pairs at once (all or none): ``{"reviews": [...]}``."""
-    return {"reviews": store.add_reviews(body.pair_ids, body.decision, reviewer=body.reviewer, note=body.note)}
+    return {"reviews": store.reviews.add(body.pair_ids, body.decision, reviewer=body.reviewer, note=body.note)}

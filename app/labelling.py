@@ -1,0 +1,212 @@
+"""Labelling one registered pair: read its scans, fit, score, write the fit files.
+
+    LabelTask (what the store knows + where the files go) -> label_pair -> PairResult
+                                                                             -> store.fits.finish
+
+:func:`label_pair` is the one per-pair step of every labelling route: ``sfl label`` (its workers,
+see :mod:`app.batch`), the web tool's "Re-optimise" and "auto-label pending", and the demo. It
+reads the pair (:func:`app.pair_io.read_pair`, checksums verified), fits it
+(:func:`sfl_core.pipeline.estimate`), scores the fit (:func:`sfl_core.quality.label_quality`, and
+every scene-flow metric against ground truth when the pair has it), writes the fit files
+atomically and returns a small :class:`PairResult`. It never raises for a bad pair: failures come
+back as results with a one-sentence error and its kind. Running it twice for the same fit id
+writes the same files in the same place (idempotent).
+
+Importing this module imports neither numpy nor torch (workers import them when they run a task).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import time
+import traceback
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any, Callable
+
+from app.errors import InvalidArgument, is_disk_full, is_permission_denied
+from app.pair_io import read_pair, write_fit_files
+from app.store import PairSource, software_version
+
+ERROR_KINDS: tuple[str, ...] = ("input", "fit", "disk-full", "permission", "crash", "internal")
+"""Why a labelling task failed: ``input`` unreadable or missing scans, ``fit`` the labeller
+refused the pair, ``disk-full``, ``permission``, ``crash`` the worker died, ``internal`` anything
+else."""
+
+
+@dataclass(frozen=True)
+class LabelTask:
+    """Everything one labelling task needs (picklable; every path absolute).
+
+    source: the pair (:meth:`app.store.PairTable.source`); fit_id: the store's fit row;
+    preset: labeller preset; fit_path / ground_path: where the fit (``.npz`` + ``.json``) and the
+    fitted ground mask of the source scan go; iterations: override of the optimiser's iteration
+    count (None = the preset's); threads: torch threads for this task (None = leave the process's
+    setting); verify: check the scans' checksums first.
+    """
+
+    source: PairSource
+    fit_id: int
+    preset: str
+    fit_path: str
+    ground_path: str
+    iterations: int | None = None
+    threads: int | None = 1
+    verify: bool = True
+
+    @classmethod
+    def for_fit(cls, store, fit: dict, source: PairSource, **options: Any) -> "LabelTask":
+        """The task of fit row ``fit`` (from :meth:`app.store.FitTable.begin`) of ``store``, whose
+        pair is ``source``."""
+        return cls(source=source, fit_id=int(fit["id"]), preset=fit["preset"],
+                   fit_path=str(store.project_file(fit["path"]).resolve()),
+                   ground_path=str(store.project_file(fit["ground_path"]).resolve()), **options)
+
+
+@dataclass(frozen=True)
+class PairResult:
+    """What a task returns to the driver (small: no arrays).
+
+    ok / error / error_kind: success, or a one-sentence reason and its kind (:data:`ERROR_KINDS`;
+    ``error_detail`` holds the traceback). Figures: ``final_loss``, ``quality`` /
+    ``outlier_share`` (:mod:`sfl_core.quality`, metres / fraction), ``n_boxes``, ``n_kept``,
+    ``n_dynamic`` (rows moved by a box), ``epe3d`` and ``metrics``
+    (:func:`sfl_core.metrics.scene_flow_metrics` on the evaluation mask) when the pair has ground
+    truth, ``config`` (the labeller config dict), ``checksum`` of the fit file, ``seconds``,
+    ``worker`` (host:pid), ``software_version``.
+    """
+
+    pair_id: int
+    fit_id: int
+    ok: bool
+    error: str | None = None
+    error_kind: str | None = None
+    error_detail: str | None = None
+    config: dict | None = None
+    checksum: str | None = None
+    final_loss: float | None = None
+    quality: float | None = None
+    outlier_share: float | None = None
+    n_boxes: int | None = None
+    n_kept: int | None = None
+    n_dynamic: int | None = None
+    epe3d: float | None = None
+    metrics: dict | None = None
+    seconds: float = 0.0
+    worker: str = ""
+    software_version: str = ""
+
+    def to_dict(self) -> dict:
+        """Plain dict of every field (what :meth:`app.store.FitTable.finish` reads)."""
+        return asdict(self)
+
+
+def check_preset(preset: str) -> str:
+    """``preset`` if it names a labeller preset, else :class:`~app.errors.InvalidArgument` listing
+    them (reads the labeller's configs, which import no torch)."""
+    from sfl_core.labeller.config import LABELLER_PRESETS
+
+    if preset not in LABELLER_PRESETS:
+        raise InvalidArgument(f"unknown labeller preset {preset!r}; choose from {', '.join(LABELLER_PRESETS)}")
+    return preset
+
+
+def worker_name() -> str:
+    """``host:pid`` of this process."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def set_torch_threads(threads: int) -> None:
+    """Limit torch (and the BLAS / OpenMP pools it uses) to ``threads`` threads in this process."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, str(threads))
+    import torch
+
+    if torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
+    try:
+        torch.set_num_interop_threads(threads)
+    except RuntimeError:
+        pass  # Only allowed before the first parallel op; later calls keep the current pool.
+
+
+def _finite(x) -> float | None:
+    return float(x) if x is not None and math.isfinite(float(x)) else None
+
+
+def fit_metrics(pair, fit) -> dict | None:
+    """Scene-flow metrics of the fit's flow against the pair's ground truth (None without GT), on
+    the evaluation mask of the pair's own ground."""
+    if not pair.has_gt:
+        return None
+    from sfl_core.metrics import evaluation_mask, scene_flow_metrics
+
+    mask = evaluation_mask(pair.pc1, ground=pair.ground1)
+    classes = pair.classes if pair.dynamic is not None else None
+    return scene_flow_metrics(fit.flow, pair.flow, mask=mask, dynamic=pair.dynamic, classes=classes)
+
+
+def label_pair(task: LabelTask, *, on_step: Callable[[dict], None] | None = None,
+               step_every: int = 10) -> PairResult:
+    """Label one pair (module docstring); never raises for a bad pair, returns a failed result.
+
+    on_step / step_every: the optimiser's observer (see :func:`sfl_core.pipeline.estimate`); an
+    interrupt it raises (e.g. :class:`~app.errors.JobCancelled`) passes through.
+    """
+    t0 = time.perf_counter()
+    stage = "input"
+    config = None
+    try:
+        if task.threads is not None:
+            set_torch_threads(task.threads)
+        pair = read_pair(task.source, verify=task.verify)
+        stage = "fit"
+        from sfl_core.labeller.config import resolve_labeller_config
+        from sfl_core.pipeline import estimate
+        from sfl_core.quality import label_quality
+
+        cfg = resolve_labeller_config(task.preset)
+        if task.iterations is not None:
+            cfg = replace(cfg, optimize=replace(cfg.optimize, iterations=int(task.iterations)))
+        config = cfg.to_dict()
+        fit = estimate(pair, cfg, on_step=on_step, step_every=step_every)
+        report = label_quality(pair.pc1, fit, pair.pc2, ground=fit.ground1)
+        metrics = fit_metrics(pair, fit)
+        stage = "write"
+        digest = write_fit_files(fit, task.fit_path, task.ground_path)
+    except Exception as exc:  # every failure becomes a recorded result; the batch goes on
+        kind, message = classify_error(exc, stage, task)
+        return PairResult(
+            pair_id=task.source.pair_id, fit_id=task.fit_id, ok=False, error=message, error_kind=kind,
+            error_detail=traceback.format_exc(limit=8), config=config, seconds=time.perf_counter() - t0,
+            worker=worker_name(), software_version=software_version(),
+        )
+    return PairResult(
+        pair_id=task.source.pair_id, fit_id=task.fit_id, ok=True, config=config, checksum=digest,
+        final_loss=_finite(fit.final_loss), quality=_finite(report.quality), outlier_share=_finite(report.outlier_share),
+        n_boxes=int(len(fit.boxes)), n_kept=fit.n_kept, n_dynamic=int(fit.dynamic.sum()),
+        epe3d=_finite(metrics["epe3d"]) if metrics else None,
+        metrics={k: _finite(v) for k, v in metrics.items()} if metrics else None,
+        seconds=time.perf_counter() - t0, worker=worker_name(), software_version=software_version(),
+    )
+
+
+def crashed_result(pair_id: int, fit_id: int, message: str) -> PairResult:
+    """The result of a task whose worker died or whose executor lost it (kind ``crash``)."""
+    return PairResult(pair_id=pair_id, fit_id=fit_id, ok=False, error=message, error_kind="crash")
+
+
+def classify_error(exc: Exception, stage: str, task: LabelTask) -> tuple[str, str]:
+    """``(error_kind, one-sentence message)`` of a task that failed in ``stage`` (input / fit / write)."""
+    if is_disk_full(exc):
+        return "disk-full", f"disk full while writing the fit of pair {task.source.pair_id} to {Path(task.fit_path).parent}"
+    if is_permission_denied(exc):
+        where = task.fit_path if stage == "write" else (exc.filename or "a scan file")
+        return "permission", f"permission denied {'writing' if stage == 'write' else 'reading'} {where}"
+    if stage == "input":
+        return "input", str(exc) if isinstance(exc, (ValueError, OSError)) else f"{type(exc).__name__}: {exc}"
+    if stage == "fit" and isinstance(exc, ValueError):
+        return "fit", f"the labeller refused the pair: {exc}"
+    return "internal", f"{type(exc).__name__} while {'fitting' if stage == 'fit' else 'writing'}: {exc}"
