@@ -110,7 +110,7 @@ def test_sources_from_saved_fit_and_pair_files(synth, tmp_path):
 
 def write_export(path, pc1, fit, ground=None, **extra):
     arrays = dict(pc1=pc1, ego_T=fit.ego_T, boxes=fit.boxes, box_T=fit.box_T, motion_prob=fit.motion_prob,
-                  box=fit.point_box)
+                  point_box=fit.point_box)
     if ground is not None:
         arrays["ground"] = ground
     arrays.update(extra)
@@ -136,8 +136,8 @@ def test_bad_sources_raise_clear_errors(synth, tmp_path):
     np.savez(bad, pc1=pc1, ego_T=fit.ego_T)
     with pytest.raises(ScanFormatError, match="missing boxes"):
         read_label_export(bad)
-    wrong = write_export(tmp_path / "wrong.npz", pc1, fit, box=fit.point_box[:-1])
-    with pytest.raises(ScanFormatError, match="box must be"):
+    wrong = write_export(tmp_path / "wrong.npz", pc1, fit, point_box=fit.point_box[:-1])
+    with pytest.raises(ScanFormatError, match="point_box must be"):
         read_label_export(wrong)
     with pytest.raises(FileNotFoundError):
         read_label_export(tmp_path / "none.npz")

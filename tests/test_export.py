@@ -185,3 +185,42 @@ def test_export_command_json_and_nothing_to_export(project, tmp_path):
     res = runner.invoke(app, ["export", str(tmp_path / "empty"), str(tmp_path / "y")])
     assert res.exit_code == 1 and "no accepted pairs to export" in res.output and not (tmp_path / "y").exists()
 
+
+def test_a_real_export_reads_back_into_the_dataset_with_every_dynamic_box(tmp_path):
+    """Each sample's ``box`` is its own variant's label (a box the variant demoted to static is -1
+    there), ``point_box`` the fit's assignment; the Dataset must rebuild the fit from the latter."""
+    from web_helpers import make_project
+
+    from sfl_core.augment.dataset import AugmentedFlowDataset, read_label_export
+    from sfl_core.labeller.fit import load_fit
+
+    root = make_project(tmp_path / "projects", n_pairs=2, labelled=2, noise=(0.0,))
+    out = tmp_path / "out"
+    with Store.open(root) as store:
+        store.reviews.add(store.pairs.ids(), "accept", reviewer="ana")
+        report = export_project(store, out, ExportOptions(variants=24, points=2048, seed=5))
+        fits = {pid: load_fit(store.project_file(store.fits.get(store.pairs.get(pid)["fit_id"])["path"]))
+                for pid in store.pairs.ids()}
+    files = sorted(out.glob("*.npz"))
+    assert report.n_samples == len(files) == 48
+    demoted = 0
+    for path in files:
+        with np.load(path) as z:
+            s = {k: z[k] for k in z.files}
+        fit = fits[int(s["pair_id"])]
+        src = read_label_export(path)
+        np.testing.assert_array_equal(src.fit.point_box, s["point_box"])
+        np.testing.assert_array_equal(src.fit.point_box, fit.point_box[s["rows"]])
+        for k in np.unique(s["point_box"][s["point_box"] >= 0]):
+            rows = s["point_box"] == k
+            moved = s["pc1"][rows].astype(np.float64) @ fit.box_T[k][:3, :3].T + fit.box_T[k][:3, 3]
+            np.testing.assert_allclose(src.fit.flow[rows], moved - s["pc1"][rows], atol=1e-5)
+            np.testing.assert_allclose(src.fit.flow[rows], fit.flow[s["rows"][rows]], atol=1e-4)
+        demoted += int(((s["box"] < 0) & (s["point_box"] >= 0)).any())
+    assert demoted > 0  # some variant made a moving box static: the two arrays differ there
+    ds = AugmentedFlowDataset([str(p) for p in files], "none", n_points=512, seed=0, repeats=1)
+    for i in range(len(ds)):
+        sample = ds.sample(i)
+        fit = fits[int(np.load(files[i])["pair_id"])]
+        rows = np.load(files[i])["rows"][sample["rows"]]
+        np.testing.assert_allclose(sample["flow"], fit.flow[rows], atol=1e-4)

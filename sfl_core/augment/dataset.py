@@ -40,7 +40,7 @@ from .config import AugmentConfig, resolve_augment_config
 from .labels import augment, generate_labels, warp_rows
 
 #: Arrays an exported label-set sample must hold.
-EXPORT_REQUIRED = ("pc1", "ego_T", "boxes", "box_T", "motion_prob", "box")
+EXPORT_REQUIRED = ("pc1", "ego_T", "boxes", "box_T", "motion_prob", "point_box")
 
 
 @dataclass(frozen=True, eq=False)
@@ -95,9 +95,11 @@ def read_label_export(path: str | Path) -> LabelSource:
     """Read an exported label-set sample ``.npz`` as a :class:`LabelSource`.
 
     Required arrays: ``pc1 (N,3)``, ``ego_T (4,4)``, ``boxes (K,7)``, ``box_T (K,4,4)`` (composed,
-    as in a fit), ``motion_prob (K,)``, ``box (N,) int`` (the fit's point-to-box assignment, -1 =
-    ego only). Optional: ``ground (N,) bool`` (or ``ground1``), ``kept (K,) bool``. Raises
-    :class:`~sfl_core.errors.ScanFormatError` naming the file and the problem.
+    as in a fit), ``motion_prob (K,)``, ``point_box (N,) int`` (the fit's point-to-box assignment,
+    -1 = ego only). Optional: ``ground (N,) bool`` (or ``ground1``), ``kept (K,) bool``. An sfl
+    export also holds ``box``, the box that moves each row in that sample's own augmented label
+    (-1 where the variant made its box static); the source is the fit, so ``box`` is not read.
+    Raises :class:`~sfl_core.errors.ScanFormatError` naming the file and the problem.
     """
     path = Path(path)
     if not path.is_file():
@@ -117,14 +119,15 @@ def read_label_export(path: str | Path) -> LabelSource:
     n = pc1.shape[0]
     boxes = np.asarray(arrays["boxes"], dtype=np.float64)
     K = boxes.shape[0] if boxes.ndim == 2 else -1
-    box = arrays["box"]
+    box = arrays["point_box"]
     checks = (
         (arrays["ego_T"].shape == (4, 4), f"ego_T must be (4, 4), got {arrays['ego_T'].shape}"),
         (boxes.ndim == 2 and boxes.shape[1] == 7, f"boxes must be (K, 7), got {boxes.shape}"),
         (arrays["box_T"].shape == (K, 4, 4), f"box_T must be ({K}, 4, 4), got {arrays['box_T'].shape}"),
         (arrays["motion_prob"].shape == (K,), f"motion_prob must be ({K},), got {arrays['motion_prob'].shape}"),
-        (box.shape == (n,) and np.issubdtype(box.dtype, np.integer), f"box must be ({n},) int, got {box.dtype} {box.shape}"),
-        (n == 0 or box.max(initial=-1) < K, f"box refers to a box index >= {K}"),
+        (box.shape == (n,) and np.issubdtype(box.dtype, np.integer),
+         f"point_box must be ({n},) int, got {box.dtype} {box.shape}"),
+        (n == 0 or box.max(initial=-1) < K, f"point_box refers to a box index >= {K}"),
     )
     for ok, problem in checks:
         if not ok:
