@@ -39,6 +39,22 @@ def test_light_commands_do_not_import_torch_or_open3d():
     assert out.stdout.strip() == "none"
 
 
+def test_checking_presets_and_importing_the_operations_imports_no_torch():
+    code = (
+        "import sys\n"
+        "import app.batch, app.export, app.importer, app.labelling, app.web.jobs\n"
+        "from app.errors import InvalidArgument\n"
+        "assert app.labelling.check_preset('kitti') == 'kitti'\n"
+        "try:\n"
+        "    app.labelling.check_preset('waymo')\n"
+        "except InvalidArgument as exc:\n"
+        "    assert 'choose from argoverse2, kitti, nuscenes, fast' in str(exc), exc\n"
+        "print(','.join(m for m in ('torch', 'open3d') if m in sys.modules) or 'none')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip() == "none"
+
+
 def test_demo_creates_a_labelled_project_and_is_idempotent(tmp_path):
     from app.store import Store
     from sfl_core.io import load_pair
