@@ -24,24 +24,27 @@ def _command_names() -> list[str]:
     return [c.name or c.callback.__name__ for c in app.registered_commands]
 
 
+def heavy_modules_after(code: str, heavy=("torch", "open3d")) -> list[str]:
+    """The modules of ``heavy`` that running ``code`` in a fresh interpreter imported."""
+    report = f"\nimport sys\nprint(','.join(m for m in {tuple(heavy)!r} if m in sys.modules))\n"
+    out = subprocess.run([sys.executable, "-c", code + report], capture_output=True, text=True, cwd=ROOT, check=True)
+    return [m for m in out.stdout.strip().split(",") if m]
+
+
 def test_light_commands_do_not_import_torch_or_open3d():
     code = (
-        "import sys\n"
         "from typer.testing import CliRunner\n"
         "from app.cli import app\n"
         "r = CliRunner()\n"
         "for args in (['--help'], ['formats'], ['version'], ['demo', '--help'], ['inspect', '--help']):\n"
         "    res = r.invoke(app, args)\n"
         "    assert res.exit_code == 0, (args, res.output)\n"
-        "print(','.join(m for m in ('torch', 'open3d', 'scipy.spatial') if m in sys.modules) or 'none')\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
-    assert out.stdout.strip() == "none"
+    assert heavy_modules_after(code, ("torch", "open3d", "scipy.spatial")) == []
 
 
 def test_checking_presets_and_importing_the_operations_imports_no_torch():
     code = (
-        "import sys\n"
         "import app.batch, app.export, app.importer, app.labelling, app.web.jobs\n"
         "from app.errors import InvalidArgument\n"
         "assert app.labelling.check_preset('kitti') == 'kitti'\n"
@@ -49,10 +52,8 @@ def test_checking_presets_and_importing_the_operations_imports_no_torch():
         "    app.labelling.check_preset('waymo')\n"
         "except InvalidArgument as exc:\n"
         "    assert 'choose from argoverse2, kitti, nuscenes, fast' in str(exc), exc\n"
-        "print(','.join(m for m in ('torch', 'open3d') if m in sys.modules) or 'none')\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
-    assert out.stdout.strip() == "none"
+    assert heavy_modules_after(code) == []
 
 
 def test_demo_creates_a_labelled_project_and_is_idempotent(tmp_path):

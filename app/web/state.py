@@ -8,7 +8,6 @@ name, then ``settings.projects_dir/NAME``. A name is checked before it touches t
 
 from __future__ import annotations
 
-import threading
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -74,7 +73,6 @@ class WebState:
         self.projects = ProjectRegistry(settings.projects_dir, settings.project_paths)
         self.viewer: Viewer | None = None
         self.jobs: WebJobs = WebJobs(self)
-        self.lock = threading.Lock()
 
     def start(self) -> None:
         """Start the viewer (when enabled)."""
