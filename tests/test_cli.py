@@ -50,6 +50,7 @@ def test_checking_presets_and_importing_the_operations_imports_no_torch():
         "assert app.labelling.check_preset('kitti') == 'kitti'\n"
         "try:\n"
         "    app.labelling.check_preset('waymo')\n"
+        "    raise AssertionError('an unknown preset was accepted')\n"
         "except InvalidArgument as exc:\n"
         "    assert 'choose from argoverse2, kitti, nuscenes, fast' in str(exc), exc\n"
     )
