@@ -64,10 +64,12 @@ def transform_lidar_to_camera(T: np.ndarray) -> np.ndarray:
     return A @ np.asarray(T, dtype=np.float64) @ np.linalg.inv(A)
 
 
-def apply_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+def apply_transform(T: np.ndarray, points: np.ndarray, *, dtype: np.dtype | type | None = None) -> np.ndarray:
     """Apply a (4,4) transform to ``(N,3)`` points with column-vector convention ``p' = R p + t``.
 
-    Computed in float64 and returned in the points' dtype (float32 stays float32).
+    Computed in float64 and returned in ``dtype``: by default the points' own (float32 stays
+    float32, integers give float64); ``dtype=np.float64`` keeps the float64 result of float32
+    points.
     """
     pts = np.asarray(points)
     T = np.asarray(T, dtype=np.float64)
@@ -75,5 +77,16 @@ def apply_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
         raise ValueError(f"transform must have shape (4, 4), got {T.shape}")
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
-    out = pts.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
-    return out.astype(pts.dtype if np.issubdtype(pts.dtype, np.floating) else np.float64, copy=False)
+    out = pts.astype(np.float64, copy=False) @ T[:3, :3].T + T[:3, 3]
+    if dtype is None:
+        dtype = pts.dtype if np.issubdtype(pts.dtype, np.floating) else np.float64
+    return out.astype(dtype, copy=False)
+
+
+def apply_row_transforms(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Move each row of ``points (M,3)`` by its own transform ``T (M,4,4)``: (M,3) float64."""
+    T = np.asarray(T, dtype=np.float64)
+    pts = np.asarray(points, dtype=np.float64)
+    if T.shape[1:] != (4, 4) or pts.shape != (len(T), 3):
+        raise ValueError(f"need (M, 4, 4) transforms and (M, 3) points, got {T.shape} and {pts.shape}")
+    return np.einsum("mij,mj->mi", T[:, :3, :3], pts) + T[:, :3, 3]

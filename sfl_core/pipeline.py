@@ -22,6 +22,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .frames import apply_transform
 from .labeller.anchors import grid_anchors, residual_seeds, segments
 from .labeller.config import LabellerConfig, resolve_labeller_config
 from .labeller.distance import hidden_from_sensor, plane_residual, vertical_fov
@@ -99,7 +100,7 @@ def estimate(
     n_seeds = 0
     seg = segments(prep.pc1, eps=cfg.anchors.segment_eps)
     if cfg.seeds:
-        warped = prep.pc1 @ ego0[:3, :3].T + ego0[:3, 3]
+        warped = apply_transform(ego0, prep.pc1, dtype=np.float64)
         sb, sm, _ = residual_seeds(prep.pc1, warped, index, cfg.anchors, tgt_normals=prep.normals2,
                                    tau=cfg.optimize.truncation, mix=cfg.optimize.point_to_point,
                                    slack=cfg.optimize.tangential_slack, ego_T=ego0,

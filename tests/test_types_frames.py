@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sfl_core.frames import (
-    R_LIDAR_CAMERA, apply_transform, camera_to_lidar, lidar_to_camera,
+    R_LIDAR_CAMERA, apply_row_transforms, apply_transform, camera_to_lidar, lidar_to_camera,
     transform_camera_to_lidar, transform_lidar_to_camera,
 )
 from sfl_core.types import Scan, ScanPair
@@ -81,3 +81,22 @@ def test_transform_conversion_commutes_with_points():
     np.testing.assert_allclose(transform_lidar_to_camera(transform_camera_to_lidar(T)), T, atol=1e-12)
     with pytest.raises(ValueError, match="shape"):
         apply_transform(np.eye(3), p_cam)
+
+
+def test_transform_helpers_keep_the_dtype_asked_for_and_the_float64_arithmetic():
+    from sfl_core.ops import make_transform, yaw_rotation
+
+    T = make_transform(yaw_rotation(0.7), np.array([1.5, -2.0, 0.25]))
+    p = _pts(50)
+    full = p.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    assert apply_transform(T, p).dtype == np.float32
+    np.testing.assert_array_equal(apply_transform(T, p), full.astype(np.float32))
+    np.testing.assert_array_equal(apply_transform(T, p, dtype=np.float64), full)
+    assert apply_transform(T, np.arange(6).reshape(2, 3)).dtype == np.float64
+    Ts = np.stack([T, np.eye(4), make_transform(yaw_rotation(-0.2), np.zeros(3))] * 2)
+    rows = apply_row_transforms(Ts, p[:6])
+    assert rows.dtype == np.float64
+    for T_i, p_i, r in zip(Ts, p[:6], rows):
+        np.testing.assert_allclose(r, apply_transform(T_i, p_i[None], dtype=np.float64)[0], atol=1e-12)
+    with pytest.raises(ValueError, match="transforms"):
+        apply_row_transforms(Ts, p[:5])

@@ -33,6 +33,7 @@ from typing import Iterator
 
 import numpy as np
 
+from ..frames import apply_row_transforms, apply_transform
 from ..labeller.fit import MotionFit
 from ..ops.so3 import make_transform, rotation_about_point, se3_inverse, so3_exp, yaw_rotation
 from ..types import Scan, ScanPair
@@ -179,7 +180,7 @@ def augment(
 
     box_T = np.asarray(fit.box_T, dtype=np.float64).reshape(K, 4, 4)
     own = box_T @ se3_inverse(ego)  # (K, 4, 4) L_k, target frame
-    centres = fit.boxes[:, :3].astype(np.float64) @ ego_star[:3, :3].T + ego_star[:3, 3]  # (K, 3) c*_k
+    centres = apply_transform(ego_star, fit.boxes[:, :3], dtype=np.float64)  # (K, 3) c*_k
     spin = rotation_about_point(yaw_rotation(noise.box_yaw), centres) if K else np.zeros((0, 4, 4))
     own_star = own @ spin
     own_star[:, :3, 3] += noise.box_trans
@@ -221,8 +222,7 @@ def _warp(p: np.ndarray, finite: np.ndarray, ego_T: np.ndarray, box_T: np.ndarra
         out[finite] = np.einsum("ij,nj->ni", ego_T[:3, :3], p[finite]) + ego_T[:3, 3]
     moved = np.flatnonzero(finite & (box >= 0))
     if len(moved):
-        T = box_T[box[moved]]  # (D, 4, 4)
-        out[moved] = np.einsum("dij,dj->di", T[:, :3, :3], p[moved]) + T[:, :3, 3]
+        out[moved] = apply_row_transforms(box_T[box[moved]], p[moved])
     return out
 
 

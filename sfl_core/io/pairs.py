@@ -35,7 +35,7 @@ from typing import Any, Literal, Sequence
 import numpy as np
 
 from ..errors import ScanFormatError
-from ..frames import Frame, camera_to_lidar, check_frame, transform_camera_to_lidar
+from ..frames import Frame, apply_transform, camera_to_lidar, check_frame, transform_camera_to_lidar
 from ..types import ScanPair
 from .poses import read_av2_poses, relative_transform
 from .scan import ScanFormat, load_scan
@@ -411,7 +411,7 @@ def _3dsfl_ego(root: Path, pc1: np.ndarray, pc2: np.ndarray) -> tuple[np.ndarray
         if ego.shape == pc1.shape:
             # float16-level rounding of pc1_ego: relative error up to 2^-11; allow 4x that.
             tol = 2.0**-9 * np.maximum(np.abs(ego), 1.0)
-            fits = [c for c, Tc in candidates.items() if np.all(np.abs(p1 @ Tc[:3, :3].T + Tc[:3, 3] - ego) <= tol)]
+            fits = [c for c, Tc in candidates.items() if np.all(np.abs(apply_transform(Tc, p1) - ego) <= tol)]
             if fits:
                 chosen = fits[0]
                 how = "pc1_ego.npy"
@@ -420,7 +420,7 @@ def _3dsfl_ego(root: Path, pc1: np.ndarray, pc2: np.ndarray) -> tuple[np.ndarray
 
         tree = cKDTree(pc2)
         sample = p1[np.linspace(0, len(p1) - 1, min(len(p1), 4000)).astype(np.int64)]
-        med = {c: float(np.median(tree.query(sample @ Tc[:3, :3].T + Tc[:3, 3], workers=-1)[0]))
+        med = {c: float(np.median(tree.query(apply_transform(Tc, sample), workers=-1)[0]))
                for c, Tc in candidates.items()}
         best, other = sorted(med, key=med.get)
         if med[best] < 0.8 * med[other]:

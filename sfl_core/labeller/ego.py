@@ -26,15 +26,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..frames import apply_transform
 from ..ops.knn import NNIndex
 from ..ops.so3 import make_transform, settle_transform, yaw_rotation
 from ..types import ScanPair
 from .config import EgoInitConfig, PolishConfig
 from .distance import plane_residual
-
-
-def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
-    return p @ T[:3, :3].T + T[:3, 3]
 
 
 def _arange(spec: tuple[float, float, float]) -> np.ndarray:
@@ -71,7 +68,7 @@ def area_weights(src: np.ndarray) -> np.ndarray:
 def robust_score(T: np.ndarray, src: np.ndarray, index: NNIndex, tgt_normals: np.ndarray, tau: float) -> float:
     """Area-weighted mean truncated distance (:func:`~sfl_core.labeller.distance.plane_residual`)
     of T @ src to the target; lower is better."""
-    d = plane_residual(_apply(T, src), index, tgt_normals, mix=0.01, tau=tau)
+    d = plane_residual(apply_transform(T, src, dtype=np.float64), index, tgt_normals, mix=0.01, tau=tau)
     return float((d * area_weights(src)).mean())
 
 

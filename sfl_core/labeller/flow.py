@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..frames import apply_row_transforms, apply_transform
 from ..ops.boxes import points_in_boxes
 from ..ops.so3 import make_transform, yaw_rotation
 
@@ -27,7 +28,7 @@ def box_transforms(ego_T: np.ndarray, boxes: np.ndarray, motion: np.ndarray) -> 
     ego_T: (4,4) source -> target. boxes: (K,7) source frame. motion: (K,3) [yaw, tx, ty].
     """
     K = len(boxes)
-    c_e = boxes[:, :3] @ ego_T[:3, :3].T + ego_T[:3, 3]  # (K, 3)
+    c_e = apply_transform(ego_T, boxes[:, :3], dtype=np.float64)  # (K, 3)
     Rz = yaw_rotation(motion[:, 0]) if K else np.zeros((0, 3, 3))
     shift = np.column_stack([motion[:, 1:3], np.zeros(K)]) if K else np.zeros((0, 3))
     t = c_e - np.einsum("kij,kj->ki", Rz, c_e) + shift
@@ -63,8 +64,7 @@ def vertical_offsets(
         rows = np.flatnonzero(pb == k)
         if len(rows) < 5:
             continue
-        T = box_T[k]
-        moved = points[rows].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        moved = apply_transform(box_T[k], points[rows], dtype=np.float64)
         tz = 0.0
         for dist in distances:
             kw = dist / 2.0
@@ -138,10 +138,9 @@ def rigid_flow(points: np.ndarray, valid: np.ndarray, ego_T: np.ndarray, box_T: 
     p = points.astype(np.float64)
     out = np.full(p.shape, np.nan)
     v = valid & (point_box < 0)
-    out[v] = p[v] @ ego_T[:3, :3].T + ego_T[:3, 3] - p[v]
+    out[v] = apply_transform(ego_T, p[v]) - p[v]
     moved = valid & (point_box >= 0)
     if moved.any():
-        T = box_T[point_box[moved]]  # (M, 4, 4)
         pm = p[moved]
-        out[moved] = np.einsum("mij,mj->mi", T[:, :3, :3], pm) + T[:, :3, 3] - pm
+        out[moved] = apply_row_transforms(box_T[point_box[moved]], pm) - pm
     return out.astype(np.float32)

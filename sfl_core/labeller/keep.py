@@ -21,7 +21,8 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from ..ops.boxes import PointTree, bev_nms, box_point_pairs, points_in_boxes, tighten_boxes
+from ..frames import apply_row_transforms, apply_transform
+from ..ops.boxes import PointTree, bev_nms, box_point_pairs, points_in_boxes, points_to_box_frame, tighten_boxes
 from .config import KeepConfig
 from .distance import facing_cosine
 from .flow import box_transforms
@@ -176,12 +177,12 @@ def observed_motion(
         scale = n_rows / len(rows)
         T = box_T[k]
         src = points[rows].astype(np.float64)
-        moved = src @ T[:3, :3].T + T[:3, 3]
+        moved = apply_transform(T, src)
         if hidden is None:
             def seen(m):
                 return float(cost(m).sum())
         else:
-            unseen = np.minimum(cost(src @ ego_T[:3, :3].T + ego_T[:3, 3]), hidden_cost)
+            unseen = np.minimum(cost(apply_transform(ego_T, src)), hidden_cost)
             src_normals = normals[rows].astype(np.float64)
             moved_normals = src_normals @ T[:3, :3].T
             was = facing_cosine(src, src_normals, sensor)
@@ -388,15 +389,14 @@ def complete_boxes(
                 if len(rows) > max_probe:
                     rows = rng.choice(rows, max_probe, replace=False)
                 q = region[rows]
-                as_box = float(cost(q @ box_T[k][:3, :3].T + box_T[k][:3, 3]).mean())
-                as_ego = float(cost(q @ ego_T[:3, :3].T + ego_T[:3, 3]).mean())
+                as_box = float(cost(apply_transform(box_T[k], q)).mean())
+                as_ego = float(cost(apply_transform(ego_T, q)).mean())
                 if as_ego - as_box >= config.complete_min_gain:
                     take |= lab == sid
         moving = headings is not None and np.isfinite(headings[k])
         yaw = float(headings[k]) if moving else b[6]
         c, s_ = np.cos(yaw), np.sin(yaw)
-        d = region - b[:3]
-        q_all = np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1], d[:, 2]], 1)
+        q_all = points_to_box_frame(region, np.r_[b[:6], yaw])  # (R, 3), x along yaw
         q = q_all[take]
         lo, hi = q.min(0), q.max(0)
         if (moving and config.complete_length > 0 and hi[0] - lo[0] < config.complete_length and cost is not None
@@ -417,8 +417,8 @@ def complete_boxes(
                     if len(faces) > max_probe:
                         faces = np.random.default_rng(1).choice(faces, max_probe, replace=False)
                     qq = region[faces]
-                    as_box = float(cost(qq @ box_T[k][:3, :3].T + box_T[k][:3, 3]).mean())
-                    as_ego = float(cost(qq @ ego_T[:3, :3].T + ego_T[:3, 3]).mean())
+                    as_box = float(cost(apply_transform(box_T[k], qq)).mean())
+                    as_ego = float(cost(apply_transform(ego_T, qq)).mean())
                     ok = as_box <= as_ego + config.complete_extend_tolerance
                 if ok:
                     take[rows] = True
@@ -472,9 +472,7 @@ def assign_points(
         sel = many[pp] & ~ground[rows][pp]
         if sel.any():
             pb, pp = pb[sel], pp[sel]
-            T = box_T[kidx[pb]]
-            q = points[rows[pp]].astype(np.float64)
-            fit = cost(np.einsum("pij,pj->pi", T[:, :3, :3], q) + T[:, :3, 3])
+            fit = cost(apply_row_transforms(box_T[kidx[pb]], points[rows[pp]]))
             # For each contested row: the best-fitting box, and the fit of the current choice.
             order = np.lexsort((fit, pp))
             pb, pp, fit = pb[order], pp[order], fit[order]
