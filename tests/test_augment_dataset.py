@@ -154,3 +154,6 @@ def test_bad_sources_raise_clear_errors(synth, tmp_path):
         LabelSource(fit, pc1, np.zeros(len(pc1) - 1, bool), "short")
     with pytest.raises(IndexError):
         AugmentedFlowDataset([(fit, pc1)], AUGMENT_PRESETS["paper"], repeats=2)[2]
+    with pytest.raises(ValueError, match="source 'flat': points must have shape"):
+        from_fit(fit, pc1[:, :2], name="flat")
+    assert from_fit(fit, pc1.astype(np.float64)).points.dtype == np.float32

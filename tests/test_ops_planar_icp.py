@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sfl_core.ops import NNIndex, apply_planar_motion, planar_icp, rotation_about_point
+from sfl_core.ops import NNIndex, apply_planar_motion, planar_icp, rotation_about_point, tukey_weights
 from sfl_core.preprocess import estimate_normals
 
 
@@ -58,3 +58,9 @@ def test_planar_icp_edge_cases_and_bad_input():
         planar_icp(np.zeros((4, 2)), index, nrm, centre=np.zeros(3))
     with pytest.raises(ValueError, match="tgt_normals"):
         planar_icp(tgt, index, nrm[:10], centre=np.zeros(3))
+
+
+def test_tukey_weights_fall_from_one_to_zero_at_the_width():
+    r = np.array([0.0, 0.05, -0.05, 0.1, -0.2, 0.3])
+    w = tukey_weights(r, 0.1)
+    np.testing.assert_allclose(w, [1.0, 0.5625, 0.5625, 0.0, 0.0, 0.0])

@@ -35,9 +35,9 @@ from torch.utils.data import Dataset
 
 from ..errors import ScanFormatError
 from ..labeller.fit import MotionFit, load_fit
-from ..types import Scan, ScanPair
+from ..types import ScanPair
 from .config import AugmentConfig, resolve_augment_config
-from .labels import augment, generate_labels, warp_rows
+from .labels import _source_points, augment, generate_labels, warp_rows
 
 #: Arrays an exported label-set sample must hold.
 EXPORT_REQUIRED = ("pc1", "ego_T", "boxes", "box_T", "motion_prob", "box")
@@ -80,14 +80,7 @@ def from_fit(fit: MotionFit, points, ground: np.ndarray | None = None, *, name: 
         if ground is None:
             ground = points.ground1
         name = name or points.name
-        pts = points.pc1
-    elif isinstance(points, Scan):
-        pts = points.points
-    else:
-        pts = np.asarray(points)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise ValueError(f"source {name!r}: points must have shape (N, 3), got {pts.shape}")
-    pts = np.ascontiguousarray(pts, dtype=np.float32)
+    pts = np.ascontiguousarray(_source_points(points, name), dtype=np.float32)
     return LabelSource(fit=fit, points=pts, usable=_usable(pts, ground, name), name=name)
 
 

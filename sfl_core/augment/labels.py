@@ -124,8 +124,9 @@ class Label:
         return int(self.pc1.shape[0])
 
 
-def _source_points(source) -> np.ndarray:
-    """The source rows (N,3) of an array, a :class:`Scan` or a :class:`ScanPair` (its pc1)."""
+def _source_points(source, name: str = "") -> np.ndarray:
+    """The source rows (N,3) of an array, a :class:`Scan` or a :class:`ScanPair` (its pc1), as
+    given; ``ValueError`` (naming the source when ``name`` is given) unless they are (N,3)."""
     if isinstance(source, ScanPair):
         pts = source.pc1
     elif isinstance(source, Scan):
@@ -133,9 +134,8 @@ def _source_points(source) -> np.ndarray:
     else:
         pts = np.asarray(source)
     if pts.ndim != 2 or pts.shape[1] != 3:
-        raise ValueError(f"source points must have shape (N, 3), got {pts.shape}")
-    if not np.issubdtype(pts.dtype, np.floating):
-        raise ValueError(f"source points must be floating point, got {pts.dtype}")
+        what = f"source {name!r}: points" if name else "source points"
+        raise ValueError(f"{what} must have shape (N, 3), got {pts.shape}")
     return pts
 
 
@@ -244,6 +244,8 @@ def generate_labels(source, fit: MotionFit, augmented: AugmentedMotion, *, rows=
         of a row is the same whichever rows are asked for.
     """
     pts = _source_points(source)
+    if not np.issubdtype(pts.dtype, np.floating):
+        raise ValueError(f"source points must be floating point, got {pts.dtype}")
     n = fit.point_box.shape[0]
     if pts.shape[0] != n or augmented.n_rows != n:
         raise ValueError(f"source has {pts.shape[0]} rows, the fit {n} and the augmentation "

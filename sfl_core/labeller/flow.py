@@ -18,6 +18,7 @@ import numpy as np
 
 from ..frames import apply_row_transforms, apply_transform
 from ..ops.boxes import points_in_boxes
+from ..ops.robust import tukey_weights
 from ..ops.so3 import make_transform, yaw_rotation
 
 
@@ -76,7 +77,7 @@ def vertical_offsets(
                     break
                 n = tgt_normals[idx[ok]]
                 r = ((y[ok] - tgt[idx[ok]]) * n).sum(1)
-                w = np.where(np.abs(r) < kw, (1.0 - (r / kw) ** 2) ** 2, 0.0)
+                w = tukey_weights(r, kw)
                 support = float((w * n[:, 2] ** 2).sum())
                 if support < min_support:
                     break

@@ -5,6 +5,8 @@ One op family per module, numpy in and out:
 - :mod:`sfl_core.ops.boxes`: the box layout ``(K, 7) = [cx, cy, cz, l, w, h, yaw]`` (drawn there),
   corners, points in boxes, bird's-eye-view IoU and NMS, tightening.
 - :mod:`sfl_core.ops.knn`: a KD-tree nearest-neighbour index.
+- :mod:`sfl_core.ops.planar_icp`: point-to-plane ICP over a planar rigid motion.
+- :mod:`sfl_core.ops.robust`: Tukey's biweight of residuals.
 - :mod:`sfl_core.ops.so3`: SO(3) exp/log, SE(3) helpers.
 
 Importing this package does not import torch. The torch ops are imported from their modules:
@@ -29,6 +31,7 @@ from .knn import NNIndex as NNIndex
 from .knn import nearest as nearest
 from .planar_icp import apply_planar_motion as apply_planar_motion
 from .planar_icp import planar_icp as planar_icp
+from .robust import tukey_weights as tukey_weights
 from .so3 import hat as hat
 from .so3 import is_rigid as is_rigid
 from .so3 import make_transform as make_transform
@@ -66,6 +69,7 @@ __all__ = [
     "so3_exp",
     "so3_log",
     "tighten_boxes",
+    "tukey_weights",
     "vee",
     "yaw_rotation",
     "yaw_to_matrix",

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from .knn import NNIndex
+from .robust import tukey_weights
 
 __all__ = ["planar_icp", "apply_planar_motion"]
 
@@ -75,7 +76,7 @@ def planar_icp(
                 break
             yo, q, nq = y[ok], tgt[idx[ok]], tgt_normals[idx[ok]]
             r = ((yo - q) * nq).sum(1)  # (C,) point-to-plane residuals
-            w = np.where(np.abs(r) < k, (1.0 - (r / k) ** 2) ** 2, 0.0)
+            w = tukey_weights(r, k)
             d = yo - (c + np.array([m[1], m[2], 0.0]))  # offsets from the moved centre
             a = np.stack([nq[:, 1] * d[:, 0] - nq[:, 0] * d[:, 1], nq[:, 0], nq[:, 1]], axis=1)  # (C, 3)
             H = (a * w[:, None]).T @ a
