@@ -33,6 +33,7 @@ from typing import Iterator
 
 import numpy as np
 
+from ..frames import apply_row_transforms, apply_transform
 from ..labeller.fit import MotionFit
 from ..ops.so3 import make_transform, rotation_about_point, se3_inverse, so3_exp, yaw_rotation
 from ..types import Scan, ScanPair
@@ -123,8 +124,9 @@ class Label:
         return int(self.pc1.shape[0])
 
 
-def _source_points(source) -> np.ndarray:
-    """The source rows (N,3) of an array, a :class:`Scan` or a :class:`ScanPair` (its pc1)."""
+def _source_points(source, name: str = "") -> np.ndarray:
+    """The source rows (N,3) of an array, a :class:`Scan` or a :class:`ScanPair` (its pc1), as
+    given; ``ValueError`` (naming the source when ``name`` is given) unless they are (N,3)."""
     if isinstance(source, ScanPair):
         pts = source.pc1
     elif isinstance(source, Scan):
@@ -132,9 +134,8 @@ def _source_points(source) -> np.ndarray:
     else:
         pts = np.asarray(source)
     if pts.ndim != 2 or pts.shape[1] != 3:
-        raise ValueError(f"source points must have shape (N, 3), got {pts.shape}")
-    if not np.issubdtype(pts.dtype, np.floating):
-        raise ValueError(f"source points must be floating point, got {pts.dtype}")
+        what = f"source {name!r}: points" if name else "source points"
+        raise ValueError(f"{what} must have shape (N, 3), got {pts.shape}")
     return pts
 
 
@@ -179,7 +180,7 @@ def augment(
 
     box_T = np.asarray(fit.box_T, dtype=np.float64).reshape(K, 4, 4)
     own = box_T @ se3_inverse(ego)  # (K, 4, 4) L_k, target frame
-    centres = fit.boxes[:, :3].astype(np.float64) @ ego_star[:3, :3].T + ego_star[:3, 3]  # (K, 3) c*_k
+    centres = apply_transform(ego_star, fit.boxes[:, :3], dtype=np.float64)  # (K, 3) c*_k
     spin = rotation_about_point(yaw_rotation(noise.box_yaw), centres) if K else np.zeros((0, 4, 4))
     own_star = own @ spin
     own_star[:, :3, 3] += noise.box_trans
@@ -221,8 +222,7 @@ def _warp(p: np.ndarray, finite: np.ndarray, ego_T: np.ndarray, box_T: np.ndarra
         out[finite] = np.einsum("ij,nj->ni", ego_T[:3, :3], p[finite]) + ego_T[:3, 3]
     moved = np.flatnonzero(finite & (box >= 0))
     if len(moved):
-        T = box_T[box[moved]]  # (D, 4, 4)
-        out[moved] = np.einsum("dij,dj->di", T[:, :3, :3], p[moved]) + T[:, :3, 3]
+        out[moved] = apply_row_transforms(box_T[box[moved]], p[moved])
     return out
 
 
@@ -244,6 +244,8 @@ def generate_labels(source, fit: MotionFit, augmented: AugmentedMotion, *, rows=
         of a row is the same whichever rows are asked for.
     """
     pts = _source_points(source)
+    if not np.issubdtype(pts.dtype, np.floating):
+        raise ValueError(f"source points must be floating point, got {pts.dtype}")
     n = fit.point_box.shape[0]
     if pts.shape[0] != n or augmented.n_rows != n:
         raise ValueError(f"source has {pts.shape[0]} rows, the fit {n} and the augmentation "
