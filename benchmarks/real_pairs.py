@@ -32,6 +32,8 @@ def icp_ego_flow(pair, ground1, ground2) -> np.ndarray:
     """Flow of Open3D point-to-plane ICP (ego only) from the identity, non-ground points in the box."""
     import open3d as o3d
 
+    from sfl_core.frames import apply_transform
+
     def cloud(p, keep):
         keep = keep & np.isfinite(p).all(1) & (np.abs(p[:, 0]) < 35) & (np.abs(p[:, 1]) < 35)
         return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p[keep].astype(np.float64)))
@@ -42,7 +44,7 @@ def icp_ego_flow(pair, ground1, ground2) -> np.ndarray:
     T = reg.registration_icp(src, tgt, 1.0, np.eye(4), reg.TransformationEstimationPointToPlane(),
                              reg.ICPConvergenceCriteria(max_iteration=50)).transformation
     p = pair.pc1.astype(np.float64)
-    return (p @ T[:3, :3].T + T[:3, 3] - p).astype(np.float32)
+    return (apply_transform(T, p) - p).astype(np.float32)
 
 
 def load_cases(only: set[str], n_synth: int):
