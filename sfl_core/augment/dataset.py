@@ -34,6 +34,7 @@ import torch
 from torch.utils.data import Dataset
 
 from ..errors import ScanFormatError
+from ..io.npz import read_npz
 from ..labeller.fit import MotionFit, load_fit
 from ..types import ScanPair
 from .config import AugmentConfig, resolve_augment_config
@@ -97,11 +98,7 @@ def read_label_export(path: str | Path) -> LabelSource:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such label export file")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except Exception as exc:  # numpy raises several types for corrupt archives
-        raise ScanFormatError(path, f"is not a readable npz file ({exc})") from None
+    arrays = dict(read_npz(path))
     missing = [k for k in EXPORT_REQUIRED if k not in arrays]
     if missing:
         raise ScanFormatError(path, f"is not a label export: missing {', '.join(missing)}")

@@ -37,6 +37,7 @@ import numpy as np
 from ..errors import ScanFormatError
 from ..frames import Frame, apply_transform, camera_to_lidar, check_frame, transform_camera_to_lidar
 from ..types import ScanPair
+from .npz import read_npz
 from .poses import read_av2_poses, relative_transform
 from .scan import ScanFormat, load_scan
 
@@ -105,7 +106,7 @@ def _read_meta(path: Path, z: Any) -> dict | None:
 
 
 def _load_canonical(path: Path, frame: Frame | None) -> ScanPair:
-    z = _open_npz(path)
+    z = read_npz(path)
     with z:
         meta = _read_meta(path, z)
         if meta is not None:
@@ -200,7 +201,7 @@ def _load_av2_log(root: Path) -> ScanPair:
     ego_T = None
     ego_file = root / "ego_motion.npz"
     if ego_file.is_file():
-        with _open_npz(ego_file) as z:
+        with read_npz(ego_file) as z:
             if "ego_motion" not in z.files:
                 raise ScanFormatError(ego_file, "lacks the array 'ego_motion' (1, 4, 4)")
             ego_T = _transform(ego_file, z["ego_motion"], "ego_motion")
@@ -228,7 +229,7 @@ def _load_av2_log(root: Path) -> ScanPair:
 
 
 def _load_av2_pair_npz(path: Path) -> ScanPair:
-    with _open_npz(path) as z:
+    with read_npz(path) as z:
         _require(path, z, ("pc1", "pc2", "flow"))
         pc1 = _points(path, z["pc1"], "pc1")
         pc2 = _points(path, z["pc2"], "pc2")
@@ -255,7 +256,7 @@ def _load_av2_pair_npz(path: Path) -> ScanPair:
 
 def _load_icpflow_npz(path: Path) -> ScanPair:
     """ICP-Flow / ZeroFlow demo export; all padded rows are kept and marked invalid."""
-    with _open_npz(path) as z:
+    with read_npz(path) as z:
         _require(path, z, ("pc1", "pc2", "gt_flow_0_1", "pc1_flows_valid_idx", "pc2_flows_valid_idx"))
         pc1 = _points(path, z["pc1"], "pc1")
         pc2 = _points(path, z["pc2"], "pc2")
@@ -301,7 +302,7 @@ def load_peer_flow(path: PathLike) -> np.ndarray:
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"pair file {p} does not exist")
-    with _open_npz(p) as z:
+    with read_npz(p) as z:
         if "est_flow" not in z.files:
             raise ScanFormatError(p, "holds no peer flow estimate (an ICP-Flow npz has 'est_flow')")
         _require(p, z, ("pc1", "pc1_flows_valid_idx"))
@@ -316,7 +317,7 @@ def load_peer_flow(path: PathLike) -> np.ndarray:
 
 
 def _load_kitti_egoflow_npz(path: Path) -> ScanPair:
-    with _open_npz(path) as z:
+    with read_npz(path) as z:
         _require(path, z, ("pc1", "pc2", "flow_ego"))
         pc1, i1 = _xyz_and_intensity(path, z["pc1"], "pc1")
         pc2, i2 = _xyz_and_intensity(path, z["pc2"], "pc2")
@@ -482,7 +483,7 @@ def detect_pair_format(path: PathLike | Sequence[PathLike]) -> str:
             "pc1.xyz + pc2.xyz (+ gt_flow.xyz), or pc1.npy + pc2.npy (+ pc3.npy)"
         )
     if p.name.lower().endswith(".npz"):
-        with _open_npz(p) as z:
+        with read_npz(p) as z:
             keys = set(z.files)
             if _read_meta(p, z) is not None:
                 return "canonical"
@@ -570,35 +571,6 @@ def _to_lidar(pair: ScanPair, why: str) -> ScanPair:
             notes=pair.notes + (f"converted from the camera frame (x right, y down, z forward; per {why}) "
                                 "to the lidar frame",),
         )
-
-
-class _NpzArrays(dict):
-    """Every array of an .npz file, read eagerly (so a corrupt member fails here, with the path)."""
-
-    @property
-    def files(self) -> list[str]:
-        return list(self.keys())
-
-    def __enter__(self) -> "_NpzArrays":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        return None
-
-
-def _open_npz(path: Path) -> Any:
-    import zipfile
-    import zlib
-
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            if not hasattr(z, "files"):
-                raise ScanFormatError(path, "is a single .npy array, not an .npz archive")
-            return _NpzArrays((k, z[k]) for k in z.files)
-    except ScanFormatError:
-        raise
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as exc:
-        raise ScanFormatError(path, f"is not a readable .npz file: {exc}") from None
 
 
 def _load_npy(path: Path) -> np.ndarray:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..ops.boxes import box_point_pairs, points_in_boxes
+from ..ops.boxes import box_point_pairs
 from ..ops.knn import NNIndex
 from ..ops.planar_icp import planar_icp
 from ..ops.so3 import yaw_rotation

@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from ..io.npz import read_npz
+
 FIT_FORMAT_VERSION = 1
 
 
@@ -114,11 +116,7 @@ def load_fit(path: str | Path) -> MotionFit:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such fit file")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except Exception as exc:  # numpy raises several types for corrupt archives
-        raise ValueError(f"{path}: not a readable npz file ({exc})") from None
+    arrays = dict(read_npz(path))
     if "meta" not in arrays:
         raise ValueError(f"{path}: not an sfl motion fit (no 'meta' entry)")
     meta = json.loads(str(arrays.pop("meta")))
