@@ -37,8 +37,13 @@ $(STAMP): pyproject.toml | sysdeps
 	$(BIN)/pip install -q -e .
 	touch $(STAMP)
 
+# The official AV2 scene flow evaluator, the oracle of the challenge-metric tests; --no-deps
+# because it requires `open3d` (the CUDA build), whose module open3d-cpu already provides.
+EVALUATOR := bucketed-scene-flow-eval==2.0.25
+
 $(DEVSTAMP): $(STAMP)
 	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q --no-deps '$(EVALUATOR)'
 	touch $(DEVSTAMP)
 
 install: sysdeps $(STAMP)

@@ -340,6 +340,13 @@ def status(
         lines.append(f"mean quality {s['mean_quality']:.3f} m (mean distance of the warped source to the target; lower is better)")
     if s["mean_epe3d"] is not None:
         lines.append(f"mean EPE3D {s['mean_epe3d']:.3f} m ({s['with_gt']} pairs with ground truth)")
+    if s["challenge"] is not None:
+        c = s["challenge"]
+        per_class = ", ".join(f"{k} {_fmt(v['dynamic'])}" for k, v in c["classes"].items() if k != "BACKGROUND")
+        t = c["threeway"]
+        lines.append(f"Argoverse 2 challenge metric over {c['pairs']} pairs: mean dynamic normalised EPE "
+                     f"{_fmt(c['mdyn'])} ({per_class}); three-way EPE {_fmt(t['mean'])} "
+                     f"(FD {_fmt(t['fd'])}, FS {_fmt(t['fs'])}, BS {_fmt(t['bs'])})")
     if s["next_review"] is not None:
         lines.append(f"next to review: pair {s['next_review']} (worst quality first)")
     for job in s["jobs_running"]:
@@ -355,13 +362,13 @@ def status(
 def pairs(
     project: str = typer.Argument(..., help="Project folder or name."),
     status: Optional[List[str]] = typer.Option(None, "--status", help="Only pairs with this status (repeatable)."),
-    sort: str = typer.Option("id", "--sort", help="id, name, status, quality, epe or updated."),
+    sort: str = typer.Option("id", "--sort", help="id, name, status, quality, epe, mdyn or updated."),
     desc: bool = typer.Option(False, "--desc", help="Descending (with --sort quality: worst first)."),
     limit: Optional[int] = typer.Option(None, "--limit", min=0, help="At most N rows."),
     offset: int = typer.Option(0, "--offset", min=0, help="Skip the first N rows."),
     as_json: bool = typer.Option(False, "--json", help="Print the rows as JSON."),
 ) -> None:
-    """One row per pair: id, frames, status, quality, EPE when ground truth exists."""
+    """One row per pair: id, frames, status, quality, EPE and mDyn when ground truth exists."""
     from app.store import PairFilter
 
     with _project(project, as_json=as_json) as store:
@@ -371,11 +378,12 @@ def pairs(
     if as_json:
         _emit("pairs", {"project": store.name, "total": total, "offset": offset, "limit": limit, "pairs": rows})
         return
-    out = [f"{'id':>6}  {'name':<24} {'frames':<34} {'status':<10} {'preset':<11} {'quality':>8} {'EPE3D':>8}  error"]
+    out = [f"{'id':>6}  {'name':<24} {'frames':<34} {'status':<10} {'preset':<11} {'quality':>8} {'EPE3D':>8} "
+           f"{'mDyn':>7}  error"]
     for r in rows:
         frames = f"{r['frame1']} -> {r['frame2']}"
         out.append(f"{r['id']:>6}  {r['name'][:24]:<24} {frames[:34]:<34} {r['status']:<10} {r['preset'][:11]:<11} "
-                   f"{_fmt(r['quality']):>8} {_fmt(r['epe3d']):>8}  {(r['error'] or '')[:80]}")
+                   f"{_fmt(r['quality']):>8} {_fmt(r['epe3d']):>8} {_fmt(r['mdyn']):>7}  {(r['error'] or '')[:80]}")
     out.append(f"{len(rows)} of {total} pairs" + (f" (status {', '.join(status)})" if status else ""))
     typer.echo("\n".join(out))
 

@@ -73,6 +73,7 @@ def run_estimate(*, source, target, pair, out, preset, frame, points, iters, see
     """
     import torch
 
+    from app.labelling import fit_metrics
     from sfl_core.io import load_pair, load_pair_from_scans
     from sfl_core.labeller.fit import save_fit
     from sfl_core.pipeline import estimate
@@ -94,10 +95,32 @@ def run_estimate(*, source, target, pair, out, preset, frame, points, iters, see
     t0 = time.perf_counter()
     fit = estimate(p, cfg)
     elapsed = time.perf_counter() - t0
-    fit = dataclasses.replace(fit, info=dict(fit.info, frame="lidar", load_s=t0 - t_load,
-                                             source=list(p.source)))
+    metrics = fit_metrics(p, fit)
+    info = dict(fit.info, frame="lidar", load_s=t0 - t_load, source=list(p.source))
+    if metrics is not None:
+        info["metrics"] = {k: v for k, v in metrics.items() if not k.endswith("buckets")}
+    fit = dataclasses.replace(fit, info=info)
     if frame == "camera":
         fit = fit_to_camera(fit)
     save_fit(out, fit)
-    return (f"{out}: {elapsed:.2f} s, {len(p.pc1)} source rows, {fit.n_kept} of {len(fit.boxes)} boxes kept, "
+    line = (f"{out}: {elapsed:.2f} s, {len(p.pc1)} source rows, {fit.n_kept} of {len(fit.boxes)} boxes kept, "
             f"{int(fit.dynamic.sum())} dynamic rows, final loss {fit.final_loss:.4f}, preset {preset}")
+    return line if metrics is None else line + "\n" + metrics_line(metrics, p.flow_kind)
+
+
+def metrics_line(m: dict, flow_kind: str) -> str:
+    """One line of the fit's scores against the pair's flow (``fit_metrics``), saying what that flow is."""
+    def f(key):
+        v = m.get(key)
+        return "-" if v is None else f"{v:.4f}"
+
+    what = "ground truth" if flow_kind == "gt" else f"{flow_kind} flow"
+    parts = [f"against the {what}: EPE3D {f('epe3d')} m", f"AccS {f('acc3d_strict')}", f"AccR {f('acc3d_relax')}"]
+    if "epe_dynamic" in m:
+        parts.append(f"dynamic EPE {f('epe_dynamic')} m")
+    if "mdyn" in m:
+        parts.append(f"mDyn {f('mdyn')} (CAR {f('dyn_car')}, OTHER_VEHICLES {f('dyn_other_vehicles')}, "
+                     f"PEDESTRIAN {f('dyn_pedestrian')}, WHEELED_VRU {f('dyn_wheeled_vru')})")
+        parts.append(f"three-way {f('epe_threeway')} (FD {f('epe_fg_dynamic')}, FS {f('epe_fg_static')}, "
+                     f"BS {f('epe_bg_static')})")
+    return ", ".join(parts)

@@ -72,10 +72,10 @@ class PairResult:
     ok / error / error_kind: success, or a one-sentence reason and its kind (:data:`ERROR_KINDS`;
     ``error_detail`` holds the traceback). Figures: ``final_loss``, ``quality`` /
     ``outlier_share`` (:mod:`sfl_core.quality`, metres / fraction), ``n_boxes``, ``n_kept``,
-    ``n_dynamic`` (rows moved by a box), ``epe3d`` and ``metrics``
-    (:func:`sfl_core.metrics.scene_flow_metrics` on the evaluation mask) when the pair has ground
-    truth, ``config`` (the labeller config dict), ``checksum`` of the fit file, ``seconds``,
-    ``worker`` (host:pid), ``software_version``.
+    ``n_dynamic`` (rows moved by a box), ``epe3d``, ``mdyn`` (the Argoverse 2 challenge's mean
+    dynamic normalised EPE, when the ground truth has classes) and ``metrics`` (:func:`fit_metrics`)
+    when the pair has ground truth, ``config`` (the labeller config dict), ``checksum`` of the fit
+    file, ``seconds``, ``worker`` (host:pid), ``software_version``.
     """
 
     pair_id: int
@@ -93,6 +93,7 @@ class PairResult:
     n_kept: int | None = None
     n_dynamic: int | None = None
     epe3d: float | None = None
+    mdyn: float | None = None
     metrics: dict | None = None
     seconds: float = 0.0
     worker: str = ""
@@ -137,15 +138,24 @@ def _finite(x) -> float | None:
 
 
 def fit_metrics(pair, fit) -> dict | None:
-    """Scene-flow metrics of the fit's flow against the pair's ground truth (None without GT), on
-    the evaluation mask of the pair's own ground."""
+    """Every metric of the fit's flow against the pair's ground truth, on the evaluation mask of
+    the pair's own ground (None without ground truth): the flat floats of
+    :func:`sfl_core.metrics.scene_flow_metrics` (with the Argoverse 2 challenge metric when the
+    pair has classes and its ego motion), plus, then, ``buckets`` and ``threeway_buckets``, the
+    challenge's sums (:meth:`sfl_core.metrics.BucketTable.to_dict`) that pool pairs into one score."""
     if not pair.has_gt:
         return None
-    from sfl_core.metrics import evaluation_mask, scene_flow_metrics
+    from sfl_core.metrics import challenge_metrics, evaluation_mask, scene_flow_metrics
 
     mask = evaluation_mask(pair.pc1, ground=pair.ground1)
-    classes = pair.classes if pair.dynamic is not None else None
-    return scene_flow_metrics(fit.flow, pair.flow, mask=mask, dynamic=pair.dynamic, classes=classes)
+    ego_flow = pair.ego_flow if pair.classes is not None else None
+    classes = pair.classes if pair.dynamic is not None or ego_flow is not None else None
+    out = {k: _finite(v) for k, v in scene_flow_metrics(fit.flow, pair.flow, mask=mask, dynamic=pair.dynamic,
+                                                         classes=classes, ego_flow=ego_flow).items()}
+    if ego_flow is not None:
+        challenge = challenge_metrics(fit.flow, pair.flow, pair.classes, ego_flow=ego_flow, mask=mask)
+        out["buckets"], out["threeway_buckets"] = challenge["buckets"], challenge["threeway_buckets"]
+    return out
 
 
 def label_pair(task: LabelTask, *, on_step: Callable[[dict], None] | None = None,
@@ -187,8 +197,8 @@ def label_pair(task: LabelTask, *, on_step: Callable[[dict], None] | None = None
         pair_id=task.source.pair_id, fit_id=task.fit_id, ok=True, config=config, checksum=digest,
         final_loss=_finite(fit.final_loss), quality=_finite(report.quality), outlier_share=_finite(report.outlier_share),
         n_boxes=int(len(fit.boxes)), n_kept=fit.n_kept, n_dynamic=int(fit.dynamic.sum()),
-        epe3d=_finite(metrics["epe3d"]) if metrics else None,
-        metrics={k: _finite(v) for k, v in metrics.items()} if metrics else None,
+        epe3d=metrics["epe3d"] if metrics else None, mdyn=metrics.get("mdyn") if metrics else None,
+        metrics=metrics,
         seconds=time.perf_counter() - t0, worker=worker_name(), software_version=software_version(),
     )
 

@@ -25,7 +25,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 DATA = ROOT.parent / "shared" / "data"
-VEHICLE_CLASSES = (1, 3)
 
 
 def icp_ego_flow(pair, ground1, ground2) -> np.ndarray:
@@ -78,10 +77,12 @@ def load_cases(only: set[str], n_synth: int):
 
 def vehicles_found(sim, fit, mask) -> tuple[int, int]:
     """(found, total) moving vehicles: >= 70 % of their scored points in one kept box and EPE < 0.10."""
+    from sfl_core.synthetic.scene import CLASS_CAR, CLASS_TRUCK
+
     pair = sim.pair
     found = total = 0
     for k in np.flatnonzero(sim.moving):
-        if sim.object_classes[k] not in VEHICLE_CLASSES:
+        if sim.object_classes[k] not in (CLASS_CAR, CLASS_TRUCK):
             continue
         rows = mask & (pair.instances == sim.instance_ids[k])
         if rows.sum() < 30:

@@ -16,10 +16,12 @@ from typing import Literal
 
 import numpy as np
 
-from .frames import FRAMES, Frame
+from .frames import FRAMES, Frame, apply_transform
 
 FlowKind = Literal["gt", "ego-only", "pseudo", "none"]
 FLOW_KINDS: tuple[str, ...] = ("gt", "ego-only", "pseudo", "none")
+GT_FLOW_KINDS: tuple[str, ...] = ("gt", "ego-only")
+"""Flow kinds that score a fit (real ground truth, or ego-motion-only flow)."""
 
 
 def _check_points(name: str, arr: np.ndarray | None, n: int | None = None) -> None:
@@ -181,7 +183,16 @@ class ScanPair:
     @property
     def has_gt(self) -> bool:
         """True when ``flow`` is real ground truth or ego-only flow (usable for scoring)."""
-        return self.flow is not None and self.flow_kind in ("gt", "ego-only")
+        return self.flow is not None and self.flow_kind in GT_FLOW_KINDS
+
+    @property
+    def ego_flow(self) -> np.ndarray | None:
+        """(N,3) float64 flow of every source row under the pair's ego motion alone
+        (``ego_T @ p - p``, NaN on non-finite rows), or None when ``ego_T`` is unknown: what the
+        Argoverse 2 challenge subtracts to score ego-compensated flow."""
+        if self.ego_T is None:
+            return None
+        return apply_transform(self.ego_T, self.pc1, dtype=np.float64) - self.pc1
 
     @staticmethod
     def from_scans(scan1: Scan, scan2: Scan, *, name: str = "", **kwargs) -> "ScanPair":

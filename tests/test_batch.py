@@ -55,7 +55,7 @@ def _kitti_frames(root: Path, pair) -> Path:
 def test_labelling_records_quality_epe_and_fit_files(tmp_path, pair_dir):
     from sfl_core.io import load_pair
     from sfl_core.labeller.fit import load_fit
-    from sfl_core.metrics import evaluation_mask, scene_flow_metrics
+    from sfl_core.metrics import BucketTable, bucketed_epe, evaluation_mask, mean_dynamic, scene_flow_metrics
     from sfl_core.quality import label_quality
 
     store = _project(tmp_path, pair_dir, n=2)
@@ -79,8 +79,19 @@ def test_labelling_records_quality_epe_and_fit_files(tmp_path, pair_dir):
     q = label_quality(pair.pc1, saved, pair.pc2, ground=ground1)
     assert fit["quality"] == pytest.approx(q.quality) and gt_row["quality"] == pytest.approx(q.quality)
     m = scene_flow_metrics(saved.flow, pair.flow, mask=evaluation_mask(pair.pc1, ground=pair.ground1),
-                           dynamic=pair.dynamic, classes=pair.classes)
+                           dynamic=pair.dynamic, classes=pair.classes, ego_flow=pair.ego_flow)
     assert gt_row["epe3d"] == pytest.approx(m["epe3d"]) and fit["metrics"]["epe_threeway"] == pytest.approx(m["epe_threeway"])
+    assert gt_row["mdyn"] == pytest.approx(m["mdyn"]) and fit["mdyn"] == gt_row["mdyn"] and 0 <= m["mdyn"] < 2
+    # The project's challenge metric pools the two pairs with ground truth point by point.
+    pooled = BucketTable.empty()
+    for row, name in ((rows[0], "pair_000"), (rows[1], "pair_001")):
+        p = load_pair(pair_dir / f"{name}.npz")
+        f = load_fit(store.project_file(store.fits.get(row["fit_id"])["path"]))
+        pooled = pooled + bucketed_epe(f.flow, p.flow, p.classes, ego_flow=p.ego_flow,
+                                       mask=evaluation_mask(p.pc1, ground=p.ground1))
+    summary = store.summary()
+    assert summary["challenge"]["pairs"] == 2 and summary["mdyn"] == pytest.approx(mean_dynamic(pooled))
+    assert summary["challenge"]["classes"]["CAR"]["dynamic"] == pytest.approx(pooled.scores()["CAR"][1], nan_ok=True)
     assert gt_row["epe3d"] < 0.5  # the fit explains the synthetic scene
     assert frames_row["has_gt"] is False and frames_row["epe3d"] is None and frames_row["quality"] is not None
     assert fit["state"] == "ok" and fit["config"]["optimize"]["iterations"] == 60 and fit["worker"]

@@ -178,7 +178,8 @@ def test_av2_log_adapter(tmp_path: Path) -> None:
     assert pair.pc1.shape == (30, 3) and pair.pc2.shape == (28, 3)
     np.testing.assert_array_equal(pair.flow, info["flow"])
     assert pair.flow_kind == "gt" and pair.frame == "lidar"
-    np.testing.assert_array_equal(pair.classes[:4], [-1, 3, -1, 19])
+    # Argoverse 2 labels count from 1 (19 = REGULAR_VEHICLE); sfl uses the challenge's ids (18).
+    np.testing.assert_array_equal(pair.classes[:4], [-1, 2, -1, 18])
     assert pair.dynamic.sum() == 6 and pair.ground1.sum() == 15 and pair.ground2 is None
     np.testing.assert_allclose(pair.ego_T, info["ego"], atol=1e-12)
     assert any("city_SE3_egovehicle" in n for n in pair.notes)
@@ -216,7 +217,7 @@ def test_av2_pair_npz_adapter(tmp_path: Path) -> None:
     assert detect_pair_format(f) == "av2-pair-npz"
     pair = load_pair(f)
     assert pair.name == "log_123" and pair.flow_kind == "gt"
-    np.testing.assert_array_equal(pair.classes[:2], [-1, 5])
+    np.testing.assert_array_equal(pair.classes[:2], [-1, 4])
     assert pair.intensity1.dtype == np.float32 and pair.intensity1[19] == 19.0
     assert pair.ground1.sum() == 4 and pair.dynamic.sum() == 3
     np.testing.assert_allclose(pair.ego_T, ego, atol=1e-6)

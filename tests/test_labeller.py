@@ -9,10 +9,11 @@ import sys
 import numpy as np
 import pytest
 
-from sfl_core.labeller.fit import MotionFit, load_fit, save_fit
+from sfl_core.labeller.fit import load_fit, save_fit
 from sfl_core.labeller.flow import box_transforms, rigid_flow
 from sfl_core.ops.so3 import is_rigid, so3_log, yaw_rotation
 from sfl_core.synthetic import simulate_pair
+from sfl_core.synthetic.scene import CLASS_CAR, CLASS_TRUCK
 
 
 @pytest.fixture(scope="module")
@@ -206,7 +207,7 @@ def test_moving_vehicles_are_found_and_their_motion_recovered():
     fit = estimate(sim.pair, "kitti")
     mask = evaluation_mask(sim.pair.pc1, ground=sim.pair.ground1)
     recovered = 0
-    for k in np.flatnonzero(sim.moving & np.isin(sim.object_classes, (1, 3))):
+    for k in np.flatnonzero(sim.moving & np.isin(sim.object_classes, (CLASS_CAR, CLASS_TRUCK))):
         rows = mask & (sim.pair.instances == sim.instance_ids[k])
         if rows.sum() < 30:
             continue

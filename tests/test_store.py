@@ -69,11 +69,11 @@ def store(tmp_path):
 
 
 def test_schema_version_matches_the_migrations_and_pragmas_are_set(store):
-    assert SCHEMA_VERSION == len(migrations.pending(_memory_db())) == 1
+    assert SCHEMA_VERSION == len(migrations.pending(_memory_db())) == 2
     assert store.db.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
     assert store.db.journal_mode == "wal"
     assert store.db.execute("PRAGMA foreign_keys").fetchone()[0] == 1
-    assert [m.name for m in migrations.applied(store.db)] == ["0001_initial"]
+    assert [m.name for m in migrations.applied(store.db)] == ["0001_initial", "0002_challenge_metric"]
     assert {"frames", "pairs", "fits", "label_sets", "reviews", "exports", "jobs"} <= set(store.db.table_names())
     assert store.integrity_check() == "ok"
     # Foreign keys are enforced: a pair cannot point at frames that do not exist.
@@ -363,3 +363,25 @@ def test_status_and_pairs_do_not_import_torch_or_open3d(tmp_path):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert out.stdout.strip() == "none", out.stderr
+
+
+def test_the_store_knows_the_flow_kinds_the_library_defines():
+    from app.store import FLOW_KINDS, GT_FLOW_KINDS
+    from sfl_core import types
+
+    assert FLOW_KINDS == types.FLOW_KINDS and GT_FLOW_KINDS == types.GT_FLOW_KINDS
+
+
+def test_a_version_1_project_is_migrated_on_open_and_keeps_its_rows(tmp_path):
+    with Store.create(tmp_path / "old") as s:
+        ids = _fill(s, 2)
+        _fake_fit(s, ids[0], 0.1)
+    conn = sqlite3.connect(tmp_path / "old" / "project.db")
+    conn.executescript("DROP INDEX idx_pairs_mdyn; ALTER TABLE pairs DROP COLUMN mdyn; ALTER TABLE fits DROP COLUMN mdyn; "
+                       "DELETE FROM _sqlite_migrations WHERE name = '0002_challenge_metric'; PRAGMA user_version = 1;")
+    conn.close()
+    with Store.open(tmp_path / "old") as s:
+        assert s.info()["schema_version"] == SCHEMA_VERSION == 2
+        row = s.pairs.get(ids[0])
+        assert row["quality"] == pytest.approx(0.1) and row["mdyn"] is None and row["fit"]["mdyn"] is None
+        assert [m.name for m in migrations.applied(s.db)][-1] == "0002_challenge_metric"

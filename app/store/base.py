@@ -48,19 +48,20 @@ def finite_or_none(x: Any) -> float | None:
     return x if math.isfinite(x) else None
 
 
+def json_ready(obj: Any) -> Any:
+    """``obj`` with every NaN or infinite float, however deep in dicts and lists, made None."""
+    if isinstance(obj, float):
+        return finite_or_none(obj)
+    if isinstance(obj, dict):
+        return {str(k): json_ready(x) for k, x in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_ready(x) for x in obj]
+    return obj
+
+
 def to_json(obj: Any) -> str:
     """Compact, key-sorted JSON; NaN and infinities become null."""
-
-    def clean(v):
-        if isinstance(v, float):
-            return finite_or_none(v)
-        if isinstance(v, dict):
-            return {str(k): clean(x) for k, x in v.items()}
-        if isinstance(v, (list, tuple)):
-            return [clean(x) for x in v]
-        return v
-
-    return json.dumps(clean(obj), sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return json.dumps(json_ready(obj), sort_keys=True, separators=(",", ":"), allow_nan=False)
 
 
 def from_json(text: str | None) -> Any:

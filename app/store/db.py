@@ -221,7 +221,9 @@ class Store:
 
         Keys: ``project``, ``path``, ``db_schema_version``, ``pairs`` (total), ``frames``, ``counts``
         (by status), ``with_gt``, ``mean_quality`` and ``mean_epe3d`` (over pairs with a current fit;
-        None when none), ``fits``, ``label_sets``, ``reviews``, ``exports``, ``failed`` (count),
+        None when none), ``challenge`` (the Argoverse 2 challenge metric pooled over the pairs
+        that have it, :meth:`PairTable.challenge`, or None), ``mdyn`` (its mean dynamic error, or
+        None), ``fits``, ``label_sets``, ``reviews``, ``exports``, ``failed`` (count),
         ``failures`` (up to ``failures`` rows ``{"pair_id", "name", "error"}``), ``next_review``
         (pair id or None) and ``jobs_running`` (rows as :meth:`JobTable.get`).
         """
@@ -236,10 +238,13 @@ class Store:
             nxt = self.pairs.next_to_review()
             running = self.jobs.running()
             info = self.info()
+            challenge = self.pairs.challenge() if agg["with_mdyn"] else None
         return {
             "project": info["name"], "path": info["path"], "db_schema_version": info["schema_version"],
             "pairs": agg["pairs"], "frames": n["frames"], "counts": counts, "with_gt": agg["with_gt"],
-            "mean_quality": agg["mean_quality"], "mean_epe3d": agg["mean_epe3d"], "fits": n["fits"],
+            "mean_quality": agg["mean_quality"], "mean_epe3d": agg["mean_epe3d"],
+            "mdyn": None if challenge is None else challenge["mdyn"], "challenge": challenge,
+            "fits": n["fits"],
             "label_sets": n["label_sets"], "reviews": n["reviews"], "exports": n["exports"],
             "failed": counts["failed"], "failures": fails, "next_review": nxt["id"] if nxt else None,
             "jobs_running": running,

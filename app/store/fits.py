@@ -23,7 +23,7 @@ class FitTable(Table):
     def get(self, fit_id: int) -> dict:
         """Fit row: ``id, pair_id, job_id, state, prev_status, preset, config`` (dict), ``path,
         ground_path`` (relative to the project), ``checksum, final_loss, quality, outlier_share,
-        n_boxes, n_kept, n_dynamic, epe3d, metrics`` (dict or None), ``seconds, software_version,
+        n_boxes, n_kept, n_dynamic, epe3d, mdyn, metrics`` (dict or None), ``seconds, software_version,
         worker, error, error_detail, started_at, finished_at``."""
         row = self._one("SELECT * FROM fits WHERE id = ?", [int(fit_id)])
         if row is None:
@@ -64,7 +64,7 @@ class FitTable(Table):
 
         result keys used: ``ok``, ``error``, ``error_detail``, ``config``, ``checksum``,
         ``final_loss``, ``quality``, ``outlier_share``, ``n_boxes``, ``n_kept``, ``n_dynamic``,
-        ``epe3d``, ``metrics``, ``seconds``, ``worker``, ``software_version``.
+        ``epe3d``, ``mdyn``, ``metrics``, ``seconds``, ``worker``, ``software_version``.
 
         Returns False, recording nothing, when the fit is no longer running (a late result of a
         task whose run was already recovered as interrupted).
@@ -80,19 +80,19 @@ class FitTable(Table):
             if r["ok"]:
                 db.execute(
                     "UPDATE fits SET state = 'ok', config = ?, checksum = ?, final_loss = ?, quality = ?, "
-                    "outlier_share = ?, n_boxes = ?, n_kept = ?, n_dynamic = ?, epe3d = ?, metrics = ?, seconds = ?, "
-                    "worker = ?, software_version = ?, error = NULL, finished_at = ? WHERE id = ?",
+                    "outlier_share = ?, n_boxes = ?, n_kept = ?, n_dynamic = ?, epe3d = ?, mdyn = ?, metrics = ?, "
+                    "seconds = ?, worker = ?, software_version = ?, error = NULL, finished_at = ? WHERE id = ?",
                     [to_json(r.get("config")), r.get("checksum"), finite_or_none(r.get("final_loss")),
                      finite_or_none(r.get("quality")), finite_or_none(r.get("outlier_share")), r.get("n_boxes"),
-                     r.get("n_kept"), r.get("n_dynamic"), finite_or_none(r.get("epe3d")),
+                     r.get("n_kept"), r.get("n_dynamic"), finite_or_none(r.get("epe3d")), finite_or_none(r.get("mdyn")),
                      None if r.get("metrics") is None else to_json(r["metrics"]), finite_or_none(r.get("seconds")),
                      r.get("worker"), r.get("software_version") or software_version(), now, int(fit_id)],
                 )
                 db.execute(
                     "UPDATE pairs SET status = 'labelled', fit_id = ?, preset = (SELECT preset FROM fits WHERE id = ?), "
-                    "quality = ?, outlier_share = ?, epe3d = ?, error = NULL, updated_at = ? WHERE id = ?",
+                    "quality = ?, outlier_share = ?, epe3d = ?, mdyn = ?, error = NULL, updated_at = ? WHERE id = ?",
                     [int(fit_id), int(fit_id), finite_or_none(r.get("quality")), finite_or_none(r.get("outlier_share")),
-                     finite_or_none(r.get("epe3d")), now, fit["pair_id"]],
+                     finite_or_none(r.get("epe3d")), finite_or_none(r.get("mdyn")), now, fit["pair_id"]],
                 )
             else:
                 db.execute(

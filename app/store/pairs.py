@@ -8,7 +8,7 @@ from typing import Iterable
 
 from app.errors import InvalidArgument, PairNotFound
 
-from .base import Table, finite_or_none, placeholders, sql_in, utc_now
+from .base import Table, finite_or_none, json_ready, placeholders, sql_in, utc_now
 from .schema import GT_FLOW_KINDS, PAIR_STATUSES
 
 PENDING_STATUSES: tuple[str, ...] = ("new", "failed")
@@ -17,7 +17,7 @@ LABELLED_STATUSES: tuple[str, ...] = ("labelled", "accepted", "rejected")
 """Statuses of pairs that have a current fit."""
 SORT_KEYS: dict[str, str] = {
     "id": "p.id", "name": "p.name", "status": "p.status", "quality": "p.quality",
-    "epe": "p.epe3d", "updated": "p.updated_at",
+    "epe": "p.epe3d", "mdyn": "p.mdyn", "updated": "p.updated_at",
 }
 """Sort keys of :meth:`PairTable.select` and the SQL column each sorts by."""
 
@@ -25,7 +25,7 @@ _HAS_GT = f"p.flow_kind IN {sql_in(GT_FLOW_KINDS)}"
 _COLUMNS = (
     f"p.id, p.name, p.status, p.preset, p.flow_kind, {_HAS_GT} AS has_gt, "
     "p.frame1_id, p.frame2_id, f1.name AS frame1, f2.name AS frame2, p.fit_id, p.quality, "
-    "p.outlier_share, p.epe3d, p.error, p.updated_at"
+    "p.outlier_share, p.epe3d, p.mdyn, p.error, p.updated_at"
 )
 _DETAIL_COLUMNS = _COLUMNS + ", p.source_id, p.pair_path, p.pair_format, p.created_at"
 _FROM = "pairs p JOIN frames f1 ON f1.id = p.frame1_id JOIN frames f2 ON f2.id = p.frame2_id"
@@ -154,12 +154,52 @@ class PairTable(Table):
         return counts
 
     def aggregate(self) -> dict:
-        """``{"pairs", "with_gt", "mean_quality", "mean_epe3d"}`` over every pair (means over the
-        pairs that have the figure; None when none has)."""
+        """``{"pairs", "with_gt", "mean_quality", "mean_epe3d", "with_mdyn"}`` over every pair (means
+        over the pairs that have the figure; None when none has; with_mdyn: pairs whose current
+        fit has the challenge metric)."""
         row = self._one(f"SELECT count(*) AS pairs, sum({_HAS_GT}) AS with_gt, avg(p.quality) AS q, "
-                        "avg(p.epe3d) AS e FROM pairs p")
+                        "avg(p.epe3d) AS e, count(p.mdyn) AS m FROM pairs p")
         return {"pairs": row["pairs"], "with_gt": row["with_gt"] or 0, "mean_quality": row["q"],
-                "mean_epe3d": row["e"]}
+                "mean_epe3d": row["e"], "with_mdyn": row["m"]}
+
+    def challenge_sums(self, key: str = "buckets") -> list[dict]:
+        """The challenge metric's bucket sums pooled over the current fits of every pair (what the
+        challenge reports for the project as one set of frames): ``[{"g", "b", "epe", "speed",
+        "n"}]`` per non-empty (group, bucket) cell of :class:`sfl_core.metrics.BucketTable`, and
+        ``key`` ``"buckets"`` (meta-classes x speed buckets) or ``"threeway_buckets"``."""
+        if key not in ("buckets", "threeway_buckets"):
+            raise InvalidArgument(f"unknown bucket table {key!r}")
+        return self._q(
+            "SELECT json_extract(c.value, '$[0]') AS g, json_extract(c.value, '$[1]') AS b, "
+            "sum(json_extract(c.value, '$[2]')) AS epe, sum(json_extract(c.value, '$[3]')) AS speed, "
+            "sum(json_extract(c.value, '$[4]')) AS n "
+            f"FROM pairs p JOIN fits f ON f.id = p.fit_id, json_each(f.metrics, '$.{key}.cells') c "
+            "WHERE p.mdyn IS NOT NULL GROUP BY g, b ORDER BY g, b")
+
+    def challenge(self) -> dict | None:
+        """The Argoverse 2 challenge metric of the project, its pairs pooled point by point as the
+        challenge pools frames: ``{"pairs", "mdyn", "classes": {meta-class: {"static", "dynamic"}},
+        "threeway": {"fd", "fs", "bs", "mean"}}``, or None when no current fit has it. Imports
+        ``sfl_core.metrics`` (numpy) only when there is something to pool."""
+        n = self._one("SELECT count(mdyn) AS n FROM pairs")["n"]
+        if not n:
+            return None
+        from sfl_core.metrics import BucketTable, summarise
+        from sfl_core.metrics.bucketed import THREEWAY_EDGES
+        from sfl_core.metrics.classes import THREEWAY_META
+
+        def table(cells, empty):
+            for c in cells:
+                empty.epe[c["g"], c["b"]] = c["epe"]
+                empty.speed[c["g"], c["b"]] = c["speed"]
+                empty.count[c["g"], c["b"]] = c["n"]
+            return empty
+
+        buckets = table(self.challenge_sums("buckets"), BucketTable.empty())
+        three = table(self.challenge_sums("threeway_buckets"), BucketTable.empty(tuple(THREEWAY_META), THREEWAY_EDGES))
+        report = summarise(buckets, three)
+        return json_ready({"pairs": int(n), "mdyn": report["mdyn"], "classes": report["classes"],
+                           "threeway": report["threeway"]})
 
     def select(
         self,
@@ -177,7 +217,8 @@ class PairTable(Table):
         key come last either way, ties are broken by id. limit None = every row from ``offset``.
 
         Row keys: ``id, name, status, preset, flow_kind, has_gt, frame1_id, frame2_id, frame1, frame2``
-        (frame names), ``fit_id, quality, outlier_share, epe3d, error, updated_at``.
+        (frame names), ``fit_id, quality, outlier_share, epe3d, mdyn, error, updated_at`` (mdyn: the
+        Argoverse 2 challenge's mean dynamic normalised EPE, for pairs whose ground truth has classes).
         """
         if sort not in SORT_KEYS:
             raise InvalidArgument(f"unknown sort key {sort!r}; choose from {', '.join(SORT_KEYS)}")
@@ -314,6 +355,6 @@ class PairTable(Table):
         self._need_tx()
         self.db.execute(
             "UPDATE pairs SET status = 'new', fit_id = NULL, quality = NULL, outlier_share = NULL, epe3d = NULL, "
-            "error = NULL, updated_at = ? WHERE (frame1_id = ? OR frame2_id = ?) AND status != 'labelling'",
+            "mdyn = NULL, error = NULL, updated_at = ? WHERE (frame1_id = ? OR frame2_id = ?) AND status != 'labelling'",
             [utc_now(), int(frame_id), int(frame_id)],
         )

@@ -9,11 +9,11 @@ referenced by their path relative to the project root):
                 for a scan file), scan or pair format, frame number, timestamp, point count,
                 checksum, pose (JSON, 16 numbers, row-major ``T_world_sensor``) when known.
 ``pairs``       two frames, status (new / labelling / labelled / failed / accepted / rejected), the
-                labeller preset, the current fit and its quality / EPE copied for fast listing,
-                the latest error.
+                labeller preset, the current fit and its quality / EPE / mDyn copied for fast
+                listing, the latest error.
 ``fits``        one row per optimisation run: state (running / ok / failed / interrupted), config
-                JSON, fit file, final loss, quality, EPE metrics (JSON), time, software version,
-                error text.
+                JSON, fit file, final loss, quality, EPE metrics (JSON, with the challenge
+                metric's bucket sums), mDyn, time, software version, error text.
 ``label_sets``  augmentation config + seed + variant count, tied to a fit.
 ``reviews``     accept / reject decisions with reviewer, note and time; history kept, latest wins
                 (it is also written to ``pairs.status``).
@@ -187,7 +187,16 @@ def m0001_initial(db: Database) -> None:
         db.execute(sql)
 
 
-SCHEMA_VERSION = 1
+@migrations(name="0002_challenge_metric")
+def m0002_challenge_metric(db: Database) -> None:
+    """The Argoverse 2 challenge metric's mean dynamic error (mDyn) of a fit, copied to its pair for
+    listing; earlier fits have none (NULL) until they are labelled again."""
+    db.execute("ALTER TABLE fits ADD COLUMN mdyn REAL")
+    db.execute("ALTER TABLE pairs ADD COLUMN mdyn REAL")
+    db.execute("CREATE INDEX idx_pairs_mdyn ON pairs (mdyn)")
+
+
+SCHEMA_VERSION = 2
 """Version of the schema this sfl writes: the number of migrations above (a test checks they agree)."""
 
 

@@ -20,7 +20,9 @@ Adapters (``format=``), all returning a pair in the lidar frame (z up, x forward
 ====================== ======================================================================
 
 Label conventions: ``flow`` takes pc1 into pc2's frame (ego motion included unless a note says
-pc1 is already ego-compensated); ``classes`` use -1 for background (AV2's class 0).
+pc1 is already ego-compensated); ``classes`` are the Argoverse 2 challenge ids
+(:data:`sfl_core.metrics.AV2_CATEGORIES`: -1 background, 0..29 the categories), so Argoverse 2
+label files, which count from 1 with 0 for none, are shifted by one.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ import numpy as np
 from ..errors import ScanFormatError
 from ..frames import Frame, apply_transform, camera_to_lidar, check_frame, transform_camera_to_lidar
 from ..types import ScanPair
+from ..metrics.classes import from_av2_label_ids
 from .npz import read_npz
 from .poses import read_av2_poses, relative_transform
 from .scan import ScanFormat, load_scan
@@ -640,10 +643,8 @@ def _float_classes(path: Path, arr: Any, name: str, n: int, valid: np.ndarray) -
 
 
 def _av2_classes(arr: np.ndarray) -> np.ndarray:
-    """AV2 category ids with 0 (background) mapped to -1, as int32."""
-    out = np.asarray(arr).astype(np.int32)
-    out[out == 0] = -1
-    return out
+    """Argoverse 2 label-file class ids (0 = none, 1..30) as sfl's challenge ids (-1 = background, 0..29), int32."""
+    return from_av2_label_ids(arr)
 
 
 def _transform(path: PathLike, arr: Any, name: str) -> np.ndarray:

@@ -24,13 +24,19 @@ from typing import Literal
 import numpy as np
 
 from ..frames import apply_transform
+from ..metrics.classes import AV2_CATEGORIES, AV2_CATEGORY_IDS
 from ..types import ScanPair
 from .lidar import KIND_BOX, KIND_GROUND, LidarModel, LidarScan, Surfaces, scan
 
-CLASS_BACKGROUND, CLASS_CAR, CLASS_PEDESTRIAN, CLASS_TRUCK = -1, 1, 2, 3
-#: Semantic class ids used in ``classes`` arrays; -1 is everything that is not an object.
+CLASS_BACKGROUND = AV2_CATEGORY_IDS["BACKGROUND"]
+CLASS_CAR = AV2_CATEGORY_IDS["REGULAR_VEHICLE"]
+CLASS_PEDESTRIAN = AV2_CATEGORY_IDS["PEDESTRIAN"]
+CLASS_TRUCK = AV2_CATEGORY_IDS["BOX_TRUCK"]
+CLASS_BICYCLIST = AV2_CATEGORY_IDS["BICYCLIST"]
+#: Semantic class ids used in ``classes`` arrays: the Argoverse 2 challenge ids
+#: (:data:`sfl_core.metrics.AV2_CATEGORIES`); -1 is everything that is not an object.
 CLASS_NAMES: dict[int, str] = {
-    CLASS_BACKGROUND: "background", CLASS_CAR: "car", CLASS_PEDESTRIAN: "pedestrian", CLASS_TRUCK: "truck",
+    c: AV2_CATEGORIES[c] for c in (CLASS_BACKGROUND, CLASS_CAR, CLASS_PEDESTRIAN, CLASS_TRUCK, CLASS_BICYCLIST)
 }
 
 _EGO_SIZE = (4.6, 1.9)
@@ -90,7 +96,7 @@ class SceneConfig:
     n_moving: tuple[int, int] = (2, 4)
     """How many of the vehicles move (at most the number of vehicles drawn)."""
     truck_fraction: float = 0.15
-    """Probability that a vehicle is a truck/van (class 3) rather than a car (class 1)."""
+    """Probability that a vehicle is a truck or van (BOX_TRUCK) rather than a car (REGULAR_VEHICLE)."""
     vehicle_speed: tuple[float, float] = (3.0, 15.0)
     """Speed of a moving vehicle (m/s)."""
     vehicle_yaw_rate: float = 0.3

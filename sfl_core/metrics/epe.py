@@ -13,7 +13,9 @@ scan's points (for pairs whose flow includes ego motion, pred must include it to
 Splits (Argoverse 2 style): ``dynamic`` gives EPE on moving and static points; with ``classes``
 (background = -1, foreground = classes >= 0) it gives the three-way EPE, the mean of the EPE on
 foreground-dynamic, foreground-static and background-static points. Background points marked
-dynamic fall in none of the three buckets.
+dynamic fall in none of the three buckets. With the ground-truth ego flow as well, the three-way
+EPE is the challenge's own (split by ego-compensated speed at 0.05 m/frame, over the scored
+meta-classes) and the challenge metric joins in (:mod:`sfl_core.metrics.bucketed`).
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ def scene_flow_metrics(
     mask: np.ndarray | None = None,
     dynamic: np.ndarray | None = None,
     classes: np.ndarray | None = None,
+    ego_flow: np.ndarray | None = None,
 ) -> dict[str, float]:
     """Score a predicted flow against the ground truth.
 
@@ -64,6 +67,13 @@ def scene_flow_metrics(
     classes: (N,) int, semantic class, background = -1; needs ``dynamic``; adds ``epe_fg_dynamic``,
         ``epe_fg_static``, ``epe_bg_static`` (and their ``n_`` counts) and ``epe_threeway``, the
         mean of those three that are not empty.
+    ego_flow: (N,3) the ground-truth ego flow (``ego_T @ p - p``; zeros for ego-compensated
+        pairs); with ``classes`` (Argoverse 2 challenge ids) the three-way EPE above is the
+        challenge's (foreground / background meta-classes, ego-compensated speed above or below
+        0.05 m/frame; its ``epe_fg_*`` / ``epe_bg_static`` / ``n_`` keys follow that split) and
+        the challenge metric is added: ``mdyn`` (mean dynamic normalised EPE), ``dyn_car``,
+        ``dyn_other_vehicles``, ``dyn_pedestrian``, ``dyn_wheeled_vru`` (each meta-class's
+        dynamic normalised EPE) and ``static_<meta-class>`` (its static EPE).
 
     Returns floats: ``epe3d``, ``acc3d_strict``, ``acc3d_relax``, ``outliers``, ``n`` (points
     scored) and ``n_invalid`` (masked-in rows left out because pred or gt is not finite), plus the
@@ -79,8 +89,8 @@ def scene_flow_metrics(
         classes = _check_vectors("classes", classes, (n_rows,))
         if classes.dtype.kind not in "iu":
             raise ValueError(f"classes must be an integer array (background = -1), got dtype {classes.dtype}")
-        if dynamic is None:
-            raise ValueError("classes was given without dynamic; the three-way EPE needs both")
+        if dynamic is None and ego_flow is None:
+            raise ValueError("classes was given without dynamic or ego_flow; the three-way EPE needs one of them")
     if not (np.issubdtype(pred.dtype, np.floating) and np.issubdtype(gt.dtype, np.floating)):
         raise ValueError(f"pred and gt must be float arrays, got {pred.dtype} and {gt.dtype}")
 
@@ -109,7 +119,24 @@ def scene_flow_metrics(
         out["epe_static"] = _mean(epe, sta)
         out["n_dynamic"] = float(np.count_nonzero(dyn))
         out["n_static"] = float(np.count_nonzero(sta))
-    if classes is not None:
+    if classes is not None and ego_flow is not None:
+        from .bucketed import bucketed_epe, mean_dynamic, threeway_table
+
+        ego_flow = _check_vectors("ego_flow", ego_flow, (n_rows, 3))
+        table = bucketed_epe(pred, gt, classes, ego_flow=ego_flow, mask=selected)
+        out["mdyn"] = mean_dynamic(table)
+        for name, (static, dyn) in table.scores().items():
+            if name != "BACKGROUND":
+                out[f"dyn_{name.lower()}"] = dyn
+            out[f"static_{name.lower()}"] = static
+        three = threeway_table(pred, gt, classes, ego_flow=ego_flow, mask=selected)
+        for key, (g, b) in {"fg_dynamic": (1, 1), "fg_static": (1, 0), "bg_static": (0, 0)}.items():
+            n = int(three.count[g, b])
+            out[f"epe_{key}"] = float(three.epe[g, b] / n) if n else math.nan
+            out[f"n_{key}"] = float(n)
+        parts = [out[f"epe_{k}"] for k in ("fg_dynamic", "fg_static", "bg_static") if not math.isnan(out[f"epe_{k}"])]
+        out["epe_threeway"] = float(np.mean(parts)) if parts else math.nan
+    elif classes is not None:
         fg = classes >= 0
         buckets = {
             "fg_dynamic": selected & fg & dynamic,
