@@ -1,15 +1,19 @@
-"""Accuracy of ``sfl estimate`` on every ground-truth pair in ../shared/data and on synthetic scenes.
+"""Accuracy of ``sfl estimate`` on every ground-truth pair in ../shared/data and on synthetic scenes,
+with the Argoverse 2 challenge metric (mean dynamic normalised EPE per class, three-way EPE).
 
     .venv/bin/python benchmarks/real_pairs.py [--preset-av2 argoverse2] [--preset-kitti kitti]
-        [--synthetic-seeds 10] [--only av2,icp,kitti94,kitti198,ddf,synthetic]
+        [--synthetic-seeds 10] [--urban-seeds 10] [--seed-offset 0] [--points 8192|all]
+        [--only av2,icp,kitti94,kitti198,ddf,synthetic,urban]
 
 Protocol (printed with the table): the whole source scan goes in (ground included) and sfl fits
 its own ground; the flow is scored on |x| < 35 and |y| < 35 (sensor frame), not ground (the pair's
 reference ground: AV2 ``is_ground_0``, ICP-Flow ``ground1``, KITTI z <= -1.4, synthetic exact), the
-real second scan as target. Baselines: zero flow, Open3D point-to-plane ICP ego only (non-ground
-points in the box, from the identity), and for the ICP-Flow demo pair that method's own
-``est_flow``. Hyper-parameters are per dataset preset; the ICP-Flow demo pair and KITTI 198-199
-are held out from tuning.
+real second scan as target. The challenge metric is ego-compensated with each pair's ground-truth
+ego motion and pools the synthetic seeds point by point. Baselines: zero flow, Open3D
+point-to-plane ICP ego only (non-ground points in the box, from the identity), and for the
+ICP-Flow demo pair that method's own ``est_flow``. Hyper-parameters are per dataset preset; the
+ICP-Flow demo pair and KITTI 198-199 are held out from tuning, and ``--seed-offset 10`` scores
+synthetic seeds the tuning never saw. ``--points all`` fits on every non-ground row.
 """
 
 from __future__ import annotations
@@ -46,8 +50,10 @@ def icp_ego_flow(pair, ground1, ground2) -> np.ndarray:
     return (apply_transform(T, p) - p).astype(np.float32)
 
 
-def load_cases(only: set[str], n_synth: int):
-    """(name, pair, reference ground1, ground2, preset, held_out) for every available case."""
+def load_cases(only: set[str], n_synth: int, *, n_urban: int = 0, seed_offset: int = 0):
+    """(name, pair or SyntheticPair, reference ground1, ground2, preset, held_out, peer flow) for
+    every available case; synthetic ``benchmark`` seeds ``seed_offset .. + n_synth`` and ``urban``
+    seeds ``seed_offset .. + n_urban``."""
     from sfl_core.io import load_pair, load_peer_flow
     from sfl_core.synthetic import simulate_pair
 
@@ -68,10 +74,11 @@ def load_cases(only: set[str], n_synth: int):
         p = load_pair(DATA / "ddf-loss")
         cases.append(("ddf-loss stereo (camera)", p, np.zeros(len(p.pc1), bool), np.zeros(len(p.pc2), bool),
                       "kitti", True, None))
-    if "synthetic" in only:
-        for s in range(n_synth):
-            sim = simulate_pair("benchmark", seed=s)
-            cases.append((f"synthetic benchmark s{s}", sim, sim.pair.ground1, sim.pair.ground2, "kitti", False, None))
+    for preset, n in (("benchmark", n_synth if "synthetic" in only else 0), ("urban", n_urban if "urban" in only else 0)):
+        for s in range(seed_offset, seed_offset + n):
+            sim = simulate_pair(preset, seed=s)
+            cases.append((f"synthetic {preset} s{s}", sim, sim.pair.ground1, sim.pair.ground2, "kitti",
+                          seed_offset > 0, None))
     return cases
 
 
@@ -95,10 +102,43 @@ def vehicles_found(sim, fit, mask) -> tuple[int, int]:
     return found, total
 
 
+CHALLENGE_COLUMNS = (("mDyn", "mdyn"), ("CAR", "dyn_car"), ("OTHER_V", "dyn_other_vehicles"),
+                     ("PED", "dyn_pedestrian"), ("VRU", "dyn_wheeled_vru"), ("FD", "epe_fg_dynamic"),
+                     ("FS", "epe_fg_static"), ("BS", "epe_bg_static"))
+
+
+def challenge_table(rows: list[tuple[str, dict]]) -> str:
+    """The challenge metric's columns of ``[(name, scene_flow_metrics dict)]`` as a text table."""
+    width, name_w = 9, max([4] + [len(n) for n, _ in rows])
+    lines = ["name".ljust(name_w) + "".join(t.rjust(width) for t, _ in CHALLENGE_COLUMNS)]
+    lines.append("-" * len(lines[0]))
+    for name, m in rows:
+        cells = ["-" if m.get(k) is None or not np.isfinite(m[k]) else f"{m[k]:.3f}" for _, k in CHALLENGE_COLUMNS]
+        lines.append(name.ljust(name_w) + "".join(c.rjust(width) for c in cells))
+    return "\n".join(lines)
+
+
+def pooled(tables) -> dict:
+    """scene_flow_metrics-style keys of the challenge metric over pooled (bucketed, three-way) tables."""
+    from functools import reduce
+    from operator import add
+
+    from sfl_core.metrics import summarise
+
+    r = summarise(reduce(add, (t[0] for t in tables)), reduce(add, (t[1] for t in tables)))
+    out = {"mdyn": r["mdyn"], "epe_fg_dynamic": r["threeway"]["fd"], "epe_fg_static": r["threeway"]["fs"],
+           "epe_bg_static": r["threeway"]["bs"]}
+    out.update({f"dyn_{k.lower()}": v["dynamic"] for k, v in r["classes"].items()})
+    return out
+
+
 def main() -> None:
+    import dataclasses
+
     import torch
 
-    from sfl_core.metrics import evaluation_mask, format_metrics_table, scene_flow_metrics
+    from sfl_core.labeller.config import resolve_labeller_config
+    from sfl_core.metrics import bucketed_epe, evaluation_mask, format_metrics_table, scene_flow_metrics, threeway_table
     from sfl_core.pipeline import estimate
     from sfl_core.synthetic import SyntheticPair
 
@@ -106,53 +146,81 @@ def main() -> None:
     ap.add_argument("--preset-av2", default="argoverse2")
     ap.add_argument("--preset-kitti", default="kitti")
     ap.add_argument("--synthetic-seeds", type=int, default=10)
-    ap.add_argument("--only", default="av2,icp,kitti94,kitti198,ddf,synthetic")
+    ap.add_argument("--urban-seeds", type=int, default=10)
+    ap.add_argument("--seed-offset", type=int, default=0, help="first synthetic seed (10: seeds the tuning never saw)")
+    ap.add_argument("--points", default="preset", help="points sampled per scan: the preset's, a number, or all")
+    ap.add_argument("--only", default="av2,icp,kitti94,kitti198,ddf,synthetic,urban")
     ap.add_argument("--no-baselines", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(1)
     only = set(args.only.split(","))
-    presets = {"argoverse2": args.preset_av2, "kitti": args.preset_kitti}
+    configs = {}
+    for key, name in (("argoverse2", args.preset_av2), ("kitti", args.preset_kitti)):
+        cfg = resolve_labeller_config(name)
+        if args.points != "preset":
+            n = None if args.points == "all" else int(args.points)
+            cfg = dataclasses.replace(cfg, preprocess=dataclasses.replace(cfg.preprocess, n_points=n))
+        configs[key] = (name, cfg)
 
-    rows, synth, found_total = [], [], [0, 0]
-    times = []
-    for name, obj, g1, g2, preset, held, peer in load_cases(only, args.synthetic_seeds):
+    rows, challenge_rows, synth, times = [], [], {}, []
+    found_total = {}
+    for name, obj, g1, g2, preset, held, peer in load_cases(only, args.synthetic_seeds, n_urban=args.urban_seeds,
+                                                             seed_offset=args.seed_offset):
         sim = obj if isinstance(obj, SyntheticPair) else None
         pair = sim.pair if sim else obj
         mask = evaluation_mask(pair.pc1, ground=g1) & pair.valid1
-        kw = {"mask": mask, "dynamic": pair.dynamic, "classes": pair.classes}
+        ego = pair.ego_flow if pair.classes is not None else None
+        kw = {"mask": mask, "dynamic": pair.dynamic, "classes": pair.classes, "ego_flow": ego}
+        label, cfg = configs[preset]
         t = time.perf_counter()
-        fit = estimate(pair, presets[preset])
+        fit = estimate(pair, cfg)
         dt = time.perf_counter() - t
         times.append(dt)
         m = scene_flow_metrics(fit.flow, pair.flow, **kw)
         tag = f"{name}{' (held out)' if held else ''}"
         if sim is not None:
-            synth.append(m)
+            kind = name.split()[1]
+            tables = (bucketed_epe(fit.flow, pair.flow, pair.classes, ego_flow=ego, mask=mask),
+                      threeway_table(fit.flow, pair.flow, pair.classes, ego_flow=ego, mask=mask))
+            synth.setdefault(kind, []).append((m, tables))
             f, tot = vehicles_found(sim, fit, mask)
-            found_total[0] += f
-            found_total[1] += tot
+            found_total[kind] = [a + b for a, b in zip(found_total.get(kind, [0, 0]), (f, tot))]
             continue
         if not args.no_baselines:
-            rows.append((f"{tag} | zero flow", scene_flow_metrics(np.zeros_like(pair.flow), pair.flow, **kw)))
+            zero = scene_flow_metrics(np.zeros_like(pair.flow), pair.flow, **kw)
             gg2 = g2 if g2 is not None else np.zeros(len(pair.pc2), bool)
-            rows.append((f"{tag} | ICP ego", scene_flow_metrics(icp_ego_flow(pair, g1, gg2), pair.flow, **kw)))
+            icp = scene_flow_metrics(icp_ego_flow(pair, g1, gg2), pair.flow, **kw)
+            rows += [(f"{tag} | zero flow", zero), (f"{tag} | ICP ego", icp)]
+            if ego is not None:
+                challenge_rows += [(f"{tag} | zero flow", zero), (f"{tag} | ICP ego", icp)]
         if peer is not None:
-            rows.append((f"{tag} | ICP-Flow est_flow", scene_flow_metrics(peer, pair.flow, **kw)))
-        m["time_s"] = dt
-        rows.append((f"{tag} | sfl [{presets[preset]}] {dt:.1f}s kept {fit.n_kept}", m))
+            pm = scene_flow_metrics(peer, pair.flow, **kw)
+            rows.append((f"{tag} | ICP-Flow est_flow", pm))
+            challenge_rows.append((f"{tag} | ICP-Flow est_flow", pm))
+        row = (f"{tag} | sfl [{label}] {dt:.1f}s kept {fit.n_kept}", m)
+        rows.append(row)
+        if ego is not None:
+            challenge_rows.append(row)
 
+    points = "" if args.points == "preset" else f", {args.points} points per scan"
     print("protocol: whole source scan in; scored on |x|<35, |y|<35, non-ground (reference ground), "
-          "real second scan as target; EPE in metres")
+          f"real second scan as target; EPE in metres{points}")
     if rows:
         print(format_metrics_table(rows))
-    if synth:
-        mean = {k: float(np.nanmean([s[k] for s in synth])) for k in synth[0]}
+    if challenge_rows:
+        print("\nArgoverse 2 challenge metric (ego-compensated; class columns: dynamic normalised EPE)")
+        print(challenge_table(challenge_rows))
+    for kind, results in synth.items():
+        seeds = f"seeds {args.seed_offset}-{args.seed_offset + len(results) - 1}"
+        mean = {k: float(np.nanmean([r[0][k] for r in results])) for k in results[0][0]}
         print()
-        print(format_metrics_table([(f"synthetic benchmark, mean of {len(synth)} seeds [{presets['kitti']}]", mean)]))
-        print(f"moving vehicles found: {found_total[0]} / {found_total[1]}"
-              f" ({100 * found_total[0] / max(found_total[1], 1):.0f} %)")
+        print(format_metrics_table([(f"synthetic {kind}, mean of {len(results)} {seeds} [{configs['kitti'][0]}]", mean)]))
+        print(challenge_table([(f"synthetic {kind}, {seeds} pooled", pooled([r[1] for r in results]))]))
+        f, tot = found_total[kind]
+        print(f"moving vehicles found: {f} / {tot} ({100 * f / max(tot, 1):.0f} %)")
     if times:
-        print(f"sfl time per pair: median {np.median(times):.2f} s, max {np.max(times):.2f} s (torch threads 1)")
+        print(f"\nsfl time per pair: median {np.median(times):.2f} s, max {np.max(times):.2f} s, first "
+              f"{times[0]:.2f} s (torch threads 1, in process, imports excluded)")
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@
          -> anchors (+ residual seeds)          labeller.anchors
          -> optimise                            labeller.optimize.optimize_motion
          -> keep boxes, assign every row        labeller.keep.keep_boxes
+         -> movers the boxes missed             labeller.movers.find_movers
          -> polish ego on static rows           labeller.ego.polish_ego
          -> boxes' vertical rise, rigid flow    labeller.flow
          -> MotionFit
@@ -28,8 +29,9 @@ from .labeller.config import LabellerConfig, resolve_labeller_config
 from .labeller.distance import hidden_from_sensor, plane_residual, vertical_fov
 from .labeller.ego import estimate_ego, off_plane_part, polish_ego
 from .labeller.fit import MotionFit
-from .labeller.flow import ground_rises, rigid_flow, vertical_offsets
+from .labeller.flow import box_transforms, ground_rises, rigid_flow, vertical_offsets
 from .labeller.keep import keep_boxes
+from .labeller.movers import find_movers
 from .labeller.optimize import optimize_motion
 from .ops.boxes import bev_iou
 from .ops.knn import NNIndex
@@ -141,12 +143,45 @@ def estimate(
     chosen = keep_boxes(res, cfg.keep, points=pair.pc1, finite=finite, ground=ground1, crop=inside,
                         sample=prep.pc1, sample_normals=prep.normals1, segments=seg, cost=cost, hidden=hidden,
                         hidden_cost=cfg.optimize.hidden_cost or 0.0, sensor=cfg.preprocess.sensor_origin)
-    kept, tight, counts, point_box = chosen.kept, chosen.boxes, chosen.counts, chosen.point_box
+    kept, tight, counts, point_box = chosen.kept, chosen.boxes, chosen.counts, chosen.point_box.copy()
+    box_T, motion_prob = chosen.box_T, res.motion_prob
     timings["boxes_to_flow"] = time.perf_counter() - t
 
     t = time.perf_counter()
+    n_movers = 0
+    if cfg.movers.enabled:
+        valid2 = pair.valid2 & np.isfinite(pair.pc2).all(axis=1)
+        hinted = ~kept & (res.motion_prob >= cfg.movers.hint_probability)
+        small = np.flatnonzero(kept & (tight[:, 3] < cfg.movers.refit_length))
+        found = find_movers(
+            pair.pc1, prep.crop1 & ~ground1 & finite & (point_box < 0), ground1,
+            pair.pc2[prep.crop2 & ~prep.ground2 & valid2], res.ego_T, cfg.movers,
+            sample_rows=prep.idx1, index=index, tgt_normals=prep.normals2,
+            hints=(res.boxes[hinted], res.motion[hinted]),
+            refits=(tuple(np.flatnonzero(point_box == k) for k in small), tight[small], chosen.motion[small]),
+            sensor=tuple(cfg.preprocess.sensor_origin),
+        )
+        n_movers = found.n
+        box_T = box_T.copy()
+        for k, action, m in zip(small, found.refits, found.refit_motion):
+            if action == "move":
+                box_T[k] = box_transforms(res.ego_T, tight[k:k + 1], m[None])[0]
+            elif action == "drop":
+                kept[k] = False
+                point_box[point_box == k] = -1
+        if found.n:
+            for j, rows in enumerate(found.rows):
+                point_box[rows] = len(tight) + j
+            tight = np.concatenate([tight, found.boxes])
+            kept = np.concatenate([kept, np.ones(found.n, bool)])
+            counts = np.concatenate([counts, [len(r) for r in found.rows]]).astype(np.int64)
+            box_T = np.concatenate([box_T, box_transforms(res.ego_T, found.boxes, found.motion)])
+            motion_prob = np.concatenate([motion_prob, np.full(found.n, cfg.movers.motion_prob)])
+    timings["movers"] = time.perf_counter() - t
+
+    t = time.perf_counter()
     ego_T = res.ego_T
-    box_T = chosen.box_T.copy()  # the rises below are added in place
+    box_T = box_T.copy()  # the rises below are added in place
     polish_report: dict = {}
     if cfg.polish.enabled:
         static = inside & (point_box < 0)
@@ -174,11 +209,12 @@ def estimate(
     point_box = remap[point_box]  # -1 maps to the last slot, which stays -1
 
     return MotionFit(
-        ego_T=ego_T, boxes=tight[keep], box_T=box_T[keep], motion_prob=res.motion_prob[keep], kept=kept[keep],
+        ego_T=ego_T, boxes=tight[keep], box_T=box_T[keep], motion_prob=motion_prob[keep], kept=kept[keep],
         box_points=counts[keep].astype(np.int64), point_box=point_box, flow=flow, ground1=ground1,
         loss_history=res.loss_history, timings=timings, config=json.loads(json.dumps(cfg.to_dict())),
         info={
-            "pair": pair.name, "n_grid_anchors": n_grid, "n_seeds": n_seeds, "n_empty_dropped": int((~keep).sum()),
+            "pair": pair.name, "n_grid_anchors": n_grid, "n_seeds": n_seeds, "n_movers": n_movers,
+            "n_empty_dropped": int((~keep).sum()),
             "iterations": res.iterations,
             "alpha": res.alpha, "terms": res.terms, "ego_init": ego_report, "polish": polish_report,
             "ground_z": ground_z, "preprocess_timings": dict(prep.timings), "software": FIT_SOFTWARE,

@@ -320,6 +320,83 @@ class PolishConfig:
 
 
 @dataclass(frozen=True)
+class MoversConfig:
+    """The pass that looks again for movers the box optimisation left: small, slow and far
+    objects, screened on the sample and verified at full resolution
+    (:mod:`sfl_core.labeller.movers`)."""
+
+    enabled: bool = True
+    """Run the pass."""
+    min_height: float = 0.15
+    """Candidate rows lie at least this high (m) above the local ground ..."""
+    segment_eps: float = 0.6
+    """... and form pieces of rows closer than this (m) to each other."""
+    min_residual_rows: int = 3
+    """A candidate needs at least this many sampled rows."""
+    residual: float = 0.04
+    """A candidate's sampled rows lie at a median distance (m) of at least this from the target
+    under the ego motion (the seeds' threshold is 0.15: a pedestrian walks 0.08-0.18 m per scan)."""
+    detect_slack: float = 0.05
+    """Tangential slack (m) of that distance: small, as a pedestrian or cyclist seen side-on moves
+    along its own surface (the optimiser's 0.2 hides such motion)."""
+    max_candidates: int = 150
+    """At most this many candidates (the largest first)."""
+    hint_probability: float = 0.5
+    """Optimised boxes the keep step dropped are candidates too when their P_M is at least this."""
+    min_points: int = 12
+    """An object needs at least this many full-resolution rows."""
+    max_size: tuple[float, float, float] = (9.0, 3.2, 4.0)
+    """An object larger than this (l, w, h in m) is structure, not a mover; rows higher than h
+    above the local ground are not part of one."""
+    face_thickness: float = 0.6
+    """An object whose rows lie within this (m) of one line in bird's-eye view is a single face ..."""
+    max_face_length: float = 2.5
+    """... and one longer than this (m) is a wall, a fence or a vehicle's side, whose apparent
+    motion across itself comes from the scan pattern (measured: the only false movers of the
+    tuning scenes were such faces) and along itself is not observable: not a mover."""
+    min_range: float = 2.5
+    """Objects nearer than this (m, x-y) to the sensor are the ego vehicle's own body or in the
+    lidar's blind zone: not movers."""
+    sample_points: int = 300
+    """Full-resolution rows of an object the verification uses (a deterministic subset)."""
+    search: float = 2.0
+    """Half-width (m) of the verification's translation grid (20 m/s at 10 Hz)."""
+    search_step: float = 0.4
+    """Step (m) of that grid; point-to-plane ICP refines from its best cells."""
+    tau: float = 0.3
+    """Distances are truncated at this (m) when scoring a motion."""
+    slack: float = 0.1
+    """Tangential slack (m) of the scoring distance (see :func:`~sfl_core.labeller.distance.plane_residual`)."""
+    min_gain: float = 0.02
+    """A motion is kept when it lowers the object's mean distance by at least this (m) ..."""
+    max_ratio: float = 0.6
+    """... to at most this share of its distance under the ego motion ..."""
+    min_motion: float = 0.05
+    """... and moves it at least this far (m per scan, x-y, relative to the ego motion) along the
+    directions its surfaces observe (the Argoverse 2 threshold of dynamic is 0.05 m per scan)."""
+    min_information: float = 0.1
+    """A direction is observed when the object's inlier normals give it at least this mean
+    information (the mean squared normal component along it over the object's rows: a face
+    across the direction gives about 1, surfaces parallel to it nothing)."""
+    max_yaw: float = 0.1
+    """Largest turn (rad per scan) of a verified object ..."""
+    yaw_length: float = 2.5
+    """... of those longer than this (m); shorter ones are registered in x-y only."""
+    motion_prob: float = 0.95
+    """Motion probability P_M given to the movers this pass finds."""
+    small_length: float = 1.2
+    """An object whose footprint is shorter than this on both sides (m; a pedestrian, a stroller,
+    a wheelchair, not the rear face of a car) ..."""
+    small_max_motion: float = 0.8
+    """... moves at most this far (m per scan; 8 m/s allows a cyclist whose box holds only its
+    rider): a longer motion found for one matches it to another object of the target."""
+    refit_length: float = 2.5
+    """Kept boxes shorter than this (m: pedestrians, cyclists, one face of a car) are registered
+    again at full resolution, their motion replaced when that fits their rows clearly better (by
+    ``min_gain``), and dropped when their motion is one they cannot make and nothing better passes."""
+
+
+@dataclass(frozen=True)
 class LabellerConfig:
     """Everything ``estimate`` needs, step by step."""
 
@@ -337,6 +414,8 @@ class LabellerConfig:
     """Which boxes move their points in the final flow."""
     polish: PolishConfig = field(default_factory=PolishConfig)
     """Final ego refinement on static rows."""
+    movers: MoversConfig = field(default_factory=MoversConfig)
+    """The full-resolution pass for the movers the optimisation left."""
 
     def to_dict(self) -> dict:
         """Plain nested dict (JSON-ready)."""
@@ -364,6 +443,7 @@ class LabellerConfig:
             "optimize": build(OptimizeConfig, d.pop("optimize", {})),
             "keep": build(KeepConfig, d.pop("keep", {})),
             "polish": build(PolishConfig, d.pop("polish", {})),
+            "movers": build(MoversConfig, d.pop("movers", {})),
         }
         seeds = d.pop("seeds", True)
         if d:

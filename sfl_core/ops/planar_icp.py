@@ -43,6 +43,7 @@ def planar_icp(
     distances: Sequence[float] = (0.5, 0.25, 0.1),
     iterations: int = 20,
     tol: float = 1e-5,
+    fit_yaw: bool = True,
 ) -> np.ndarray:
     """Robust point-to-plane ICP of ``points`` onto the target, over ``[yaw, tx, ty]``.
 
@@ -53,6 +54,8 @@ def planar_icp(
     the stages, coarse to fine; each stage weights residuals with Tukey's biweight of width
     half the distance. iterations: at most this many Gauss-Newton steps per stage; a stage
     ends early once a step moves less than ``tol`` (rad or m).
+    fit_yaw: False keeps the yaw at ``init`` and fits the x-y shift alone (small objects, whose few
+    points cannot tell a turn from noise).
     Returns the motion ``(3,)`` float64. With fewer than 3 correspondences a stage keeps its
     starting motion (there is nothing to fit).
     """
@@ -79,11 +82,16 @@ def planar_icp(
             w = tukey_weights(r, k)
             d = yo - (c + np.array([m[1], m[2], 0.0]))  # offsets from the moved centre
             a = np.stack([nq[:, 1] * d[:, 0] - nq[:, 0] * d[:, 1], nq[:, 0], nq[:, 1]], axis=1)  # (C, 3)
+            if not fit_yaw:
+                a = a[:, 1:]
             H = (a * w[:, None]).T @ a
             g = (a * w[:, None]).T @ r
-            H[np.diag_indices(3)] += 1e-6 * (1.0 + w.sum())
+            H[np.diag_indices(len(H))] += 1e-6 * (1.0 + w.sum())
             step = -np.linalg.solve(H, g)
-            m += step
+            if fit_yaw:
+                m += step
+            else:
+                m[1:] += step
             if np.abs(step).max() < tol:
                 break
     return m

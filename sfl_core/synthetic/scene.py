@@ -18,7 +18,7 @@ Class ids are in :data:`CLASS_NAMES`; instance ids are the rows of the object ar
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Literal
 
 import numpy as np
@@ -107,6 +107,16 @@ class SceneConfig:
     """Walking speed (m/s)."""
     pedestrian_yaw_rate: float = 0.5
     """Largest yaw rate of a pedestrian (rad/s)."""
+    n_crossing: tuple[int, int] = (0, 0)
+    """Pedestrians crossing the road (walking across the lanes), besides those on the sidewalks."""
+    n_cyclists: tuple[int, int] = (0, 0)
+    """Cyclists riding along the outer lanes (class BICYCLIST)."""
+    cyclist_speed: tuple[float, float] = (3.0, 6.0)
+    """Riding speed (m/s)."""
+    n_slow: tuple[int, int] = (0, 0)
+    """Slow vehicles, creeping or pulling away in the lanes, besides the ``n_moving`` ones."""
+    slow_speed: tuple[float, float] = (0.5, 3.0)
+    """Speed of a slow vehicle (m/s)."""
     object_range: float = 30.0
     """Vehicles and pedestrians are centred within this distance of the sensor at scan 1 (m)."""
     ego_speed: tuple[float, float] = (5.0, 12.0)
@@ -183,6 +193,13 @@ SCENE_PRESETS: dict[str, SceneConfig] = {
         n_pedestrians=(1, 3), object_range=30.0, ego_speed=(5.0, 12.0), ego_yaw_rate=0.2,
     ),
 }
+SCENE_PRESETS["urban"] = replace(
+    SCENE_PRESETS["benchmark"], name="urban", n_pedestrians=(3, 5), n_crossing=(2, 3), n_cyclists=(1, 2),
+    n_slow=(1, 2),
+)
+"""``urban``: the ``benchmark`` scene plus every kind of small or slow mover: 5-8 pedestrians
+(3-5 on the sidewalks, 2-3 crossing the road), 1-2 cyclists along the outer lanes and 1-2 slow
+vehicles (0.5-3 m/s) besides the fast ones."""
 
 
 def resolve_config(config: SceneConfig | str) -> SceneConfig:
@@ -420,8 +437,10 @@ def draw_scene(config: SceneConfig | str = "default", *, seed: int = 0) -> Scene
 
     def place(kind: str, k: int) -> None:
         for _ in range(_PLACEMENT_TRIES):
-            if kind == "pedestrian":
+            if kind in ("pedestrian", "crossing"):
                 cls, size = CLASS_PEDESTRIAN, (rng.uniform(0.4, 0.7), rng.uniform(0.5, 0.7), rng.uniform(1.5, 1.9))
+            elif kind == "cyclist":
+                cls, size = CLASS_BICYCLIST, (rng.uniform(1.6, 1.9), rng.uniform(0.5, 0.7), rng.uniform(1.6, 1.8))
             elif rng.random() < cfg.truck_fraction:
                 cls, size = CLASS_TRUCK, (rng.uniform(5.5, 8.0), rng.uniform(2.0, 2.5), rng.uniform(2.2, 3.2))
             else:
@@ -435,6 +454,19 @@ def draw_scene(config: SceneConfig | str = "default", *, seed: int = 0) -> Scene
                 speed, yaw_rate = uni(cfg.pedestrian_speed), rng.uniform(-1, 1) * cfg.pedestrian_yaw_rate
                 lo, hi = half_drive + 0.2, half_drive + sidewalk[side] - 0.2
                 refl, margin = rng.uniform(0.15, 0.4), 0.3
+            elif kind == "crossing":
+                y = rng.uniform(-half_drive, half_drive)
+                yaw = rng.choice([np.pi / 2, -np.pi / 2]) + rng.uniform(-0.3, 0.3)
+                speed, yaw_rate = uni(cfg.pedestrian_speed), rng.uniform(-1, 1) * cfg.pedestrian_yaw_rate
+                lo, hi = 0.0, half_drive + min(sidewalk) - 0.2
+                refl, margin = rng.uniform(0.15, 0.4), 0.3
+            elif kind == "cyclist":
+                lane = int(rng.choice([0, n_lanes - 1]))
+                y = lane_centres[lane] + np.sign(lane_centres[lane]) * rng.uniform(0.5, 1.0)
+                yaw = lane_heading[lane] + rng.uniform(-0.05, 0.05)
+                speed, yaw_rate = uni(cfg.cyclist_speed), rng.uniform(-1, 1) * cfg.vehicle_yaw_rate
+                lo, hi = 0.0, half_road - 0.05
+                refl, margin = rng.uniform(0.2, 0.6), 0.4
             elif kind == "parked" and cfg.parking:
                 sign = rng.choice([-1.0, 1.0])
                 y = sign * (half_road + parking / 2) + rng.uniform(-0.15, 0.15)
@@ -448,6 +480,8 @@ def draw_scene(config: SceneConfig | str = "default", *, seed: int = 0) -> Scene
                 yaw = lane_heading[lane] + rng.uniform(-0.05, 0.05)
                 if kind == "moving":
                     speed, yaw_rate = uni(cfg.vehicle_speed), rng.uniform(-1, 1) * cfg.vehicle_yaw_rate
+                elif kind == "slow":
+                    speed, yaw_rate = uni(cfg.slow_speed), rng.uniform(-1, 1) * cfg.vehicle_yaw_rate
                 else:
                     speed = yaw_rate = 0.0
                 lo, hi = 0.0, half_road - 0.05
@@ -477,6 +511,14 @@ def draw_scene(config: SceneConfig | str = "default", *, seed: int = 0) -> Scene
         place("moving" if k < n_moving else "parked", k)
     for k in range(n_peds):
         place("pedestrian", n_vehicles + k)
+    # Drawn after every object above, and only when asked for, so presets without them draw
+    # exactly the scenes they always drew.
+    k = n_vehicles + n_peds
+    for kind, counts in (("crossing", cfg.n_crossing), ("cyclist", cfg.n_cyclists), ("slow", cfg.n_slow)):
+        if counts[1] > 0:
+            for _ in range(int(rng.integers(counts[0], counts[1] + 1))):
+                place(kind, k)
+                k += 1
 
     obj = np.array(objects, dtype=np.float64).reshape(-1, 10)
     cls, l, w, hh, x, y, yaw, speed, yaw_rate, refl = obj.T

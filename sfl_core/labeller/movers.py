@@ -1,0 +1,452 @@
+"""Movers the box optimisation left behind: small, slow and far objects, found on the sample and
+verified at full resolution.
+
+The optimiser prices motion per point on an 8192-row sample, so a pedestrian at 20 m (ten sampled
+rows moving 0.1 m), a car creeping at 1 m/s or a far car of twenty sampled rows rarely wins a
+box, and the keep step's observability test on the same sample drops most of the rest. This
+pass looks at every object-sized piece of the scene again:
+
+1. **Candidates**: the connected pieces of the sample between ``min_height`` and the top of
+   ``max_size`` above the local ground (trees and awnings over a car no longer join it), of at
+   most ``max_size``, not moved by a kept box, whose sampled rows the ego motion leaves at a
+   median distance of at least ``residual`` from the target; and the boxes the optimiser held
+   moving (P_M at least ``hint_probability``) that the keep step dropped, with their motion.
+2. **Screen** (all candidates at once, on the sample): an x-y shift per candidate by robust
+   point-to-plane ICP from no motion (and from the hint), kept when it lowers the candidate's
+   mean distance by ``min_gain`` and to at most ``max_ratio`` of it.
+3. **Verify** (the survivors, at full resolution): the object's rows inside its rectangle, the
+   target's rows around it with their own normals, the same registration from the screen's
+   shift, from no motion, from the hint and from a coarse translation grid, with a yaw for
+   objects longer than ``yaw_length`` (at most ``max_yaw``); the same verdict, then the motion
+   keeps only its components along directions the object's surfaces observe (a car side slides
+   along itself) and must still move the object at least ``min_motion``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..frames import apply_transform
+from ..ops.boxes import PointTree, points_in_boxes
+from ..ops.knn import NNIndex
+from ..ops.planar_icp import apply_planar_motion, planar_icp
+from ..ops.robust import tukey_weights
+from ..preprocess.normals import estimate_normals
+from .anchors import fit_rectangle, segments
+from .config import MoversConfig
+from .distance import plane_residual
+
+
+@dataclass(frozen=True, eq=False)
+class Movers:
+    """What :func:`find_movers` found: J objects.
+
+    boxes: (J,7) source frame, each object's rectangle; motion: (J,3) [yaw, tx, ty] relative to
+    the ego motion (about the box's ego-moved centre, target frame), the labeller's box motion;
+    rows: J arrays of the source file's rows each object moves; gains: (J,) how much lower (m)
+    the object's mean distance to the target is under its motion than under the ego motion.
+    """
+
+    boxes: np.ndarray
+    motion: np.ndarray
+    rows: tuple[np.ndarray, ...]
+    gains: np.ndarray
+    refits: tuple[str, ...] = ()
+    """For each box given to refit: ``"keep"`` its motion, ``"move"`` to ``refit_motion``, or
+    ``"drop"`` it (its motion is one it cannot make)."""
+    refit_motion: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """(R,3) the new motions of the refitted boxes (NaN where not ``"move"``)."""
+
+    @property
+    def n(self) -> int:
+        """Number of movers found."""
+        return len(self.boxes)
+
+
+def _none(n_refits: int = 0) -> Movers:
+    return Movers(np.zeros((0, 7)), np.zeros((0, 3)), (), np.zeros(0), ("keep",) * n_refits,
+                  np.full((n_refits, 3), np.nan))
+
+
+def find_movers(
+    points1: np.ndarray,
+    free: np.ndarray,
+    ground1: np.ndarray,
+    points2: np.ndarray,
+    ego_T: np.ndarray,
+    config: MoversConfig,
+    *,
+    sample_rows: np.ndarray,
+    index: NNIndex,
+    tgt_normals: np.ndarray,
+    hints: tuple[np.ndarray, np.ndarray] | None = None,
+    refits: tuple[tuple[np.ndarray, ...], np.ndarray, np.ndarray] | None = None,
+    sensor: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> Movers:
+    """Find movers among the source rows ``free`` (module docstring).
+
+    points1: (N,3) every row of the source file, sensor frame, z up. free: (N,) bool the rows that
+    may move (finite, non-ground, inside the crop, not moved by a kept box); ground1: (N,) bool
+    the ground rows (the local ground height). points2: (M,3) the target's finite non-ground rows
+    inside the crop, target frame. ego_T: (4,4) source -> target. sample_rows: (n,) the rows of
+    ``points1`` the optimiser sampled; index, tgt_normals: the KD-tree over the sampled target and
+    its normals. hints: optional (boxes (H,7), motions (H,3)) the optimiser held moving.
+    refits: optional (rows (R arrays), boxes (R,7), motions (R,3)) of kept boxes to register again
+    at full resolution (small ones, whose sampled rows are too few to trust; see :func:`_refit`).
+    sensor: (3,) the lidar's position (normals face it).
+    """
+    n_refits = 0 if refits is None else len(refits[1])
+    if not config.enabled or len(points2) < 10:
+        return _none(n_refits)
+    ground = _GroundHeight(points1, ground1)
+    groups, hint_of = _candidates(points1, free, ground, sample_rows, ego_T, index, tgt_normals, hints, config)
+    if not groups and not n_refits:
+        return _none()
+    movable = np.flatnonzero(free)
+    tree = PointTree(points1[movable])  # every candidate's full-resolution rows come from it
+    rects = [fit_rectangle(points1[grp], pad=0.3) for grp in groups]
+    cores = [movable[points_in_boxes(tree, r[None]) == 0] for r in rects]
+    target, normals = _local_target(points2, points1, ego_T, rects + ([] if refits is None else list(refits[1])),
+                                    config, sensor)
+    if target is None:
+        return _none(n_refits)
+    rng = np.random.default_rng(0)
+    actions, new_motion = [], np.full((n_refits, 3), np.nan)
+    for r in range(n_refits):
+        rows, box, motion = refits[0][r], refits[1][r], refits[2][r]
+        action, m = _refit(points1[rows], box, motion, ego_T, target, normals, config, rng)
+        actions.append(action)
+        if m is not None:
+            new_motion[r] = m
+    if not groups:
+        return Movers(np.zeros((0, 7)), np.zeros((0, 3)), (), np.zeros(0), tuple(actions), new_motion)
+    shifts, passed = _screen(points1, cores, hint_of, ego_T, target, normals, config, rng)
+    claimed = np.zeros(len(points1), bool)
+    boxes, motions, taken_rows, gains = [], [], [], []
+    for g in np.flatnonzero(passed):
+        rows = _object_rows(points1, movable, tree, ground, rects[g], config)
+        rows = rows[~claimed[rows]]
+        if len(rows) < config.min_points:
+            continue
+        box = fit_rectangle(points1[rows], pad=0.1)
+        if not _plausible(points1[rows], box, config):
+            continue
+        fitted = _verify(points1[rows], box, ego_T, target, normals, shifts[g], hint_of.get(g), config, rng)
+        if fitted is None:
+            continue
+        motion, gain = fitted
+        claimed[rows] = True
+        boxes.append(box)
+        motions.append(motion)
+        taken_rows.append(rows)
+        gains.append(gain)
+    if not boxes:
+        return Movers(np.zeros((0, 7)), np.zeros((0, 3)), (), np.zeros(0), tuple(actions), new_motion)
+    return Movers(np.asarray(boxes), np.asarray(motions), tuple(taken_rows), np.asarray(gains), tuple(actions),
+                  new_motion)
+
+
+def _plausible(pts: np.ndarray, box: np.ndarray, config: MoversConfig) -> bool:
+    """Whether an object's rows ``pts (P,3)`` in rectangle ``box`` can be a mover: no larger than
+    ``max_size``, not a single long face, not at the sensor."""
+    if np.any(box[3:6] > np.asarray(config.max_size)) or np.hypot(box[0], box[1]) < config.min_range:
+        return False
+    across = np.array([-np.sin(box[6]), np.cos(box[6])])
+    thickness = float(np.ptp(pts[:, :2] @ across))
+    return not (thickness < config.face_thickness and box[3] > config.max_face_length)
+
+
+def _local_target(points2, points1, ego_T, rects, config, sensor, reach: float = 2.5):
+    """``(index, normals)`` of the target rows within reach of any candidate (its rectangle's
+    half-diagonal, the grown object, the search and the truncation), normals from those rows."""
+    from scipy.spatial import cKDTree
+
+    centres = apply_transform(ego_T, np.array([r[:3] for r in rects]), dtype=np.float64)
+    radii = np.array([0.5 * np.hypot(r[3], r[4]) for r in rects]) + reach + config.search + config.tau
+    tree = cKDTree(points2[:, :2])
+    near = np.unique(np.concatenate([np.asarray(tree.query_ball_point(c[:2], r), dtype=np.int64)
+                                     for c, r in zip(centres, radii)]))
+    if len(near) < 10:
+        return None, None
+    local = points2[near].astype(np.float64)
+    normals = estimate_normals(local.astype(np.float32), knn=12, sensor_origin=sensor).astype(np.float64)
+    return NNIndex(local), normals
+
+
+class _GroundHeight:
+    """Each row's height (m) above the median height of its ``k`` nearest ground rows in x-y."""
+
+    def __init__(self, points: np.ndarray, ground: np.ndarray, k: int = 6, most: int = 20000) -> None:
+        from scipy.spatial import cKDTree
+
+        g = points[ground & np.isfinite(points).all(axis=1)]
+        if len(g) > most:
+            g = g[np.linspace(0, len(g) - 1, most).astype(np.int64)]
+        self.points, self.k, self.ground = points, k, g
+        self.tree = cKDTree(g[:, :2]) if len(g) >= k else None
+        finite = np.isfinite(points[:, 2])
+        self.lowest = float(points[finite, 2].min()) if finite.any() else 0.0
+
+    def __call__(self, rows: np.ndarray) -> np.ndarray:
+        z = self.points[rows, 2].astype(np.float64)
+        if self.tree is None or len(rows) == 0:
+            return z - self.lowest
+        _, idx = self.tree.query(self.points[rows, :2], k=self.k)
+        return z - np.median(self.ground[idx, 2], axis=1)
+
+
+def _object_rows(points1, movable, tree, ground, rect, config, reach: float = 2.5):
+    """An object's full-resolution rows: the movable rows near its candidate rectangle ``rect``
+    (grown by ``reach``), below the top of ``max_size`` above the ground, in the connected pieces
+    (``segment_eps`` apart at most) that touch the rectangle itself."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    wide = rect.copy()
+    wide[3:5] += 2 * reach
+    near = movable[points_in_boxes(tree, wide[None]) == 0]
+    near = near[ground(near) < config.max_size[2]]
+    if len(near) == 0:
+        return near
+    inside = points_in_boxes(points1[near], rect[None]) == 0
+    pairs = cKDTree(points1[near]).query_pairs(config.segment_eps, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(near), len(near)))
+    _, labels = connected_components(graph, directed=False)
+    return np.sort(near[np.isin(labels, np.unique(labels[inside]))])
+
+
+def _candidates(points1, free, ground, sample_rows, ego_T, index, tgt_normals, hints, config):
+    """``(groups, hints)``: the sample rows of every candidate (a list of (S,) row arrays) and the
+    hinted motion of some of them ({candidate: (3,)})."""
+    rows = np.unique(sample_rows[free[sample_rows]])
+    height = ground(rows)
+    rows = rows[(height >= config.min_height) & (height < config.max_size[2])]
+    groups, hint_of = [], {}
+    if len(rows) >= config.min_residual_rows:
+        warped = apply_transform(ego_T, points1[rows], dtype=np.float64)
+        d = plane_residual(warped, index, tgt_normals, mix=0.01, tau=config.tau, slack=config.detect_slack)
+        labels = segments(points1[rows], eps=config.segment_eps)
+        for sid in np.unique(labels[labels >= 0]):
+            members = np.flatnonzero(labels == sid)
+            if len(members) < config.min_residual_rows or np.median(d[members]) < config.residual:
+                continue
+            ext = points1[rows[members]].max(axis=0) - points1[rows[members]].min(axis=0)
+            if np.hypot(ext[0], ext[1]) > np.hypot(*config.max_size[:2]):
+                continue
+            groups.append(rows[members])
+    if hints is not None and len(hints[0]):
+        inside = points_in_boxes(points1[rows], hints[0], margin=0.2) if len(rows) else np.zeros(0, np.int64)
+        for k in range(len(hints[0])):
+            members = rows[inside == k]
+            if len(members) < config.min_residual_rows:
+                continue
+            overlap = [g for g, grp in enumerate(groups) if np.isin(members, grp).mean() > 0.3]
+            if overlap:
+                hint_of.setdefault(overlap[0], hints[1][k])
+            else:
+                hint_of[len(groups)] = hints[1][k]
+                groups.append(members)
+    order = sorted(range(len(groups)), key=lambda g: -len(groups[g]))[: config.max_candidates]
+    return [groups[g] for g in order], {i: hint_of[g] for i, g in enumerate(order) if g in hint_of}
+
+
+def _screen(points1, objects, hint_of, ego_T, index, normals, config, rng, per_object: int = 100):
+    """``(shifts (G,2), passed (G,) bool)``: every candidate object's best x-y shift (by one batched
+    translation ICP of at most ``per_object`` of its rows from no motion, and one from the hints)
+    and whether it passes the gain test."""
+    G = len(objects)
+    picked = [o if len(o) <= per_object else np.sort(rng.choice(o, per_object, replace=False)) for o in objects]
+    group = np.concatenate([np.full(len(o), i) for i, o in enumerate(picked)])
+    sizes = np.bincount(group, minlength=G)
+    warped = apply_transform(ego_T, points1[np.concatenate(picked)], dtype=np.float64)
+
+    def cost(shift):
+        moved = warped + np.column_stack([shift[group], np.zeros(len(group))])
+        d = plane_residual(moved, index, normals, mix=0.01, tau=config.tau, slack=config.slack)
+        return np.bincount(group, weights=d, minlength=G) / np.maximum(sizes, 1)
+
+    base = cost(np.zeros((G, 2)))
+    best, best_cost = np.zeros((G, 2)), base.copy()
+    starts = [np.zeros((G, 2))]
+    if hint_of:
+        h = np.zeros((G, 2))
+        for g, m in hint_of.items():
+            h[g] = m[1:3]
+        starts.append(h)
+    for start in starts:
+        shift = _batched_shift_icp(warped, group, start, index, normals)
+        c = cost(shift)
+        better = c < best_cost
+        best[better], best_cost[better] = shift[better], c[better]
+    passed = (sizes >= config.min_points) & (base - best_cost >= config.min_gain) \
+        & (best_cost <= config.max_ratio * base) & (np.linalg.norm(best, axis=1) >= config.min_motion)
+    return best, passed
+
+
+def _batched_shift_icp(pts, group, start, index, normals, distances=(0.5, 0.25, 0.1), iterations: int = 8):
+    """One x-y shift per group of ``pts (P,3)``: robust point-to-plane ICP of all groups at once
+    (one KD query per step), from ``start (G,2)``."""
+    G = len(start)
+    shift = start.astype(np.float64).copy()
+    tgt = index.target[:, :3]
+    for dist in distances:
+        for _ in range(iterations):
+            y = pts + np.column_stack([shift[group], np.zeros(len(group))])
+            _, idx = index.query(y, distance_upper_bound=dist)
+            ok = idx < index.n
+            if not ok.any():
+                break
+            g, n = group[ok], normals[idx[ok]]
+            r = ((y[ok] - tgt[idx[ok]]) * n).sum(1)
+            w = tukey_weights(r, dist / 2.0)
+            nx, ny = n[:, 0], n[:, 1]
+            hxx = np.bincount(g, w * nx * nx, G) + 1e-6
+            hxy = np.bincount(g, w * nx * ny, G)
+            hyy = np.bincount(g, w * ny * ny, G) + 1e-6
+            gx, gy = np.bincount(g, w * nx * r, G), np.bincount(g, w * ny * r, G)
+            det = hxx * hyy - hxy * hxy
+            step = -np.column_stack([hyy * gx - hxy * gy, hxx * gy - hxy * gx]) / det[:, None]
+            step = np.clip(step, -0.5, 0.5)
+            shift += step
+            if np.abs(step).max() < 1e-4:
+                break
+    return shift
+
+
+@dataclass(frozen=True, eq=False)
+class _Fit:
+    """An object's registration at full resolution: its mean distance under the ego motion
+    (``base``), the best motion found and its mean distance, that motion's observed part, and the
+    mean distance of any motion (``cost``)."""
+
+    base: float
+    best: np.ndarray
+    best_cost: float
+    observed: np.ndarray
+    cost: object
+
+    @property
+    def gain(self) -> float:
+        return self.base - self.best_cost
+
+    def passes(self, config: MoversConfig) -> bool:
+        """The verdict of the module docstring."""
+        return (self.gain >= config.min_gain and self.best_cost <= config.max_ratio * self.base
+                and float(np.hypot(*self.observed)) >= config.min_motion)
+
+    @property
+    def motion(self) -> np.ndarray:
+        return np.array([self.best[0], self.observed[0], self.observed[1]])
+
+
+def _verify(pts, box, ego_T, index, normals, shift, hint, config, rng):
+    """``(motion (3,), gain)`` of an object's full-resolution rows ``pts (P,3)`` (source frame)
+    when a motion passes the verdict of the module docstring, else None."""
+    fit = _register(pts, box, ego_T, index, normals, shift, hint, config, rng)
+    return (fit.motion, fit.gain) if fit is not None and fit.passes(config) else None
+
+
+def _register(pts, box, ego_T, index, normals, shift, hint, config, rng) -> _Fit | None:
+    """Register an object's full-resolution rows ``pts (P,3)`` (source frame) onto the target
+    (``index``, ``normals``: the full-resolution target rows and their normals) from no motion,
+    ``shift`` (2,), ``hint`` (3,) or None and a coarse grid; None when the ego motion already
+    explains the rows (mean distance under ``min_gain``)."""
+    if len(pts) > config.sample_points:
+        pts = pts[rng.choice(len(pts), config.sample_points, replace=False)]
+    warped = apply_transform(ego_T, pts, dtype=np.float64)  # (P, 3) target frame
+    centre = apply_transform(ego_T, box[None, :3], dtype=np.float64)[0]
+
+    def cost(m):
+        d = plane_residual(apply_planar_motion(warped, centre, m), index, normals, mix=0.01, tau=config.tau,
+                           slack=config.slack)
+        return float(d.mean())
+
+    def grid_cost(shifts, rows):
+        """Mean distance of ``warped[rows]`` moved by each x-y shift of ``shifts (S,2)``, ``(S,)``."""
+        moved = warped[rows][None, :, :] + np.concatenate([shifts, np.zeros((len(shifts), 1))], 1)[:, None, :]
+        d = plane_residual(moved.reshape(-1, 3), index, normals, mix=0.01, tau=config.tau, slack=config.slack)
+        return d.reshape(len(shifts), len(rows)).mean(axis=1)
+
+    base = cost(np.zeros(3))
+    if base < config.min_gain:
+        return None
+    fit_yaw = box[3] >= config.yaw_length
+    reach = _max_motion(box, config)
+    starts = [np.zeros(3), np.array([0.0, *shift])] + _grid_starts(grid_cost, reach, config, rng, len(warped))
+    if hint is not None and np.all(np.isfinite(hint)):
+        starts.append(np.array([hint[0] if fit_yaw else 0.0, hint[1], hint[2]]))
+    best, best_cost = np.zeros(3), base
+    for m0 in starts:
+        if np.hypot(m0[1], m0[2]) > reach:
+            continue
+        m = planar_icp(warped, index, normals, centre=centre, init=m0, distances=(0.5, 0.25, 0.1),
+                       iterations=10, tol=1e-4, fit_yaw=fit_yaw)
+        if abs(m[0]) > config.max_yaw or np.hypot(m[1], m[2]) > reach:
+            continue
+        c = cost(m)
+        if c < best_cost:
+            best, best_cost = m, c
+    observed = _observed_shift(apply_planar_motion(warped, centre, best), index, normals, best[1:], config)
+    return _Fit(base=base, best=best, best_cost=best_cost, observed=observed, cost=cost)
+
+
+def _refit(pts, box, motion, ego_T, index, normals, config, rng):
+    """What to do with a small kept box: ``("move", new motion (3,))`` when a registration at full
+    resolution fits its rows clearly better than its own motion, ``("drop", None)`` when its own
+    motion is one the object cannot make (a pedestrian matched to another object) and nothing
+    better passes, else ``("keep", None)``."""
+    fit = _register(pts, box, ego_T, index, normals, np.asarray(motion[1:3]), motion, config, rng)
+    if fit is None:
+        return "drop", None  # the ego motion explains the rows already
+    own = fit.cost(np.asarray(motion, dtype=np.float64)) if np.hypot(motion[1], motion[2]) <= _max_motion(box, config) \
+        else np.inf  # a motion the object cannot make matched it to another one
+    if fit.passes(config) and own - fit.best_cost >= config.min_gain:
+        return "move", fit.motion
+    if not np.isfinite(own):
+        return "drop", None
+    return "keep", None
+
+
+def _max_motion(box: np.ndarray, config: MoversConfig) -> float:
+    """The longest motion (m per scan) an object of rectangle ``box`` can make."""
+    return config.small_max_motion if max(box[3], box[4]) < config.small_length else config.search + 0.5
+
+
+def _grid_starts(cost, reach: float, config, rng, n: int, keep: int = 2) -> list[np.ndarray]:
+    """The ``keep`` best x-y shifts of a coarse grid over ``reach`` (at most ``config.search``;
+    every shift scored in one query, on at most 60 rows)."""
+    rows = rng.choice(n, min(n, 60), replace=False)
+    half = min(reach, config.search)
+    offs = np.arange(-half, half + 1e-9, min(config.search_step, half / 2))
+    grid = np.stack(np.meshgrid(offs, offs, indexing="ij"), -1).reshape(-1, 2)
+    scores = cost(grid, rows)
+    return [np.array([0.0, *grid[i]]) for i in np.argsort(scores, kind="stable")[:keep]]
+
+
+def _observed_shift(moved, index, normals, shift, config) -> np.ndarray:
+    """``shift (2,)`` without its components along directions the object's inliers do not observe.
+
+    The information of a direction u is the mean of ``(n . u)^2`` over the moved rows, counting
+    the rows whose point-to-plane residual is an inlier (below half the truncation): about 1 for
+    a face across u, 0 for surfaces parallel to it, which slide along u at no cost.
+    """
+    _, idx = index.query(moved, distance_upper_bound=config.tau)
+    ok = idx < index.n
+    if ok.sum() < 5:
+        return np.zeros(2)
+    n = normals[idx[ok]]
+    r = ((moved[ok] - index.target[idx[ok], :3]) * n).sum(1)
+    inl = np.abs(r) < config.tau / 2
+    if inl.sum() < 5:
+        return np.zeros(2)
+    nxy = n[inl, :2]
+    info = nxy.T @ nxy / len(moved)
+    val, vec = np.linalg.eigh(info)
+    out = np.zeros(2)
+    for lam, u in zip(val, vec.T):
+        if lam >= config.min_information:
+            out += u * float(u @ shift)
+    return out

@@ -1,0 +1,129 @@
+"""The full-resolution pass for the movers the box optimisation leaves (sfl_core.labeller.movers)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sfl_core.labeller.config import MoversConfig, resolve_labeller_config
+from sfl_core.labeller.movers import _batched_shift_icp, _observed_shift, _plausible, _refit
+from sfl_core.ops import NNIndex
+
+
+def _without_movers(cfg):
+    return dataclasses.replace(cfg, movers=dataclasses.replace(cfg.movers, enabled=False))
+
+
+def _instance_epe(pair, fit, instance) -> float:
+    from sfl_core.metrics import evaluation_mask
+
+    rows = evaluation_mask(pair.pc1, ground=pair.ground1) & (pair.instances == instance)
+    assert rows.sum() >= 100
+    return float(np.linalg.norm(fit.flow[rows] - pair.flow[rows], axis=1).mean())
+
+
+@pytest.mark.slow
+def test_a_walking_pedestrian_the_boxes_miss_is_found_and_a_wrong_small_box_is_refitted():
+    import torch
+
+    from sfl_core.pipeline import estimate
+    from sfl_core.synthetic import simulate_pair
+
+    torch.set_num_threads(1)
+    cfg = resolve_labeller_config("kitti")
+    # Urban seed 0, pedestrian 9: 339 rows walking 0.16 m per scan that no box takes.
+    sim = simulate_pair("urban", seed=0)
+    assert sim.object_classes[9] == 16 and sim.moving[9]
+    assert _instance_epe(sim.pair, estimate(sim.pair, _without_movers(cfg)), 9) > 0.1
+    fit = estimate(sim.pair, cfg)
+    assert _instance_epe(sim.pair, fit, 9) < 0.05 and fit.info["n_movers"] >= 1
+    # Urban seed 1, pedestrian 9: the optimiser's own box moves it 2.8 m (matched to another
+    # object); registered again at full resolution with a pedestrian's speed limit, it walks.
+    sim = simulate_pair("urban", seed=1)
+    assert _instance_epe(sim.pair, estimate(sim.pair, _without_movers(cfg)), 9) > 1.0
+    assert _instance_epe(sim.pair, estimate(sim.pair, cfg), 9) < 0.05
+
+
+@pytest.mark.slow
+def test_a_scene_where_nothing_moves_gets_no_movers():
+    import torch
+
+    from sfl_core.pipeline import estimate
+    from sfl_core.synthetic import SCENE_PRESETS, simulate_pair
+
+    torch.set_num_threads(1)
+    still = dataclasses.replace(SCENE_PRESETS["benchmark"], name="still", n_moving=(0, 0), n_pedestrians=(0, 0))
+    for seed in (0, 1):
+        fit = estimate(simulate_pair(still, seed=seed).pair, "kitti")
+        assert fit.info["n_movers"] == 0 and not fit.dynamic.any()
+
+
+def _plane_points(rng, centre, normal, size=1.0, n=200):
+    """Points on a square patch of a plane through ``centre`` with unit ``normal``."""
+    normal = np.asarray(normal, float) / np.linalg.norm(normal)
+    u = np.cross(normal, [0.0, 0.0, 1.0]) if abs(normal[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    a, b = rng.uniform(-size / 2, size / 2, (2, n))
+    return np.asarray(centre) + a[:, None] * u + b[:, None] * v
+
+
+def test_batched_shift_icp_recovers_each_groups_own_shift():
+    rng = np.random.default_rng(0)
+    # Two objects, each a corner of two faces (x and y normals), moved by different shifts.
+    objs, targets, normals = [], [], []
+    for centre, shift in (((5.0, 0.0, 0.0), (0.12, -0.05)), ((0.0, 8.0, 0.0), (-0.3, 0.2))):
+        faces = [(np.array(centre) + [0.5, 0, 0], (1, 0, 0)), (np.array(centre) + [0, 0.5, 0], (0, 1, 0))]
+        src = np.vstack([_plane_points(rng, c, nrm) for c, nrm in faces])
+        objs.append(src)
+        targets.append(src + [shift[0], shift[1], 0.0])
+        normals.append(np.vstack([np.tile(nrm, (200, 1)) for _, nrm in faces]))
+    pts = np.vstack(objs)
+    group = np.repeat([0, 1], [len(o) for o in objs])
+    index = NNIndex(np.vstack(targets))
+    shift = _batched_shift_icp(pts, group, np.zeros((2, 2)), index, np.vstack(normals).astype(float))
+    np.testing.assert_allclose(shift, [[0.12, -0.05], [-0.3, 0.2]], atol=0.01)
+
+
+def test_observed_shift_drops_what_a_single_face_cannot_show():
+    rng = np.random.default_rng(1)
+    face = _plane_points(rng, (10.0, 0.0, 0.0), (1.0, 0.0, 0.0), size=2.0, n=400)  # a face across x
+    index = NNIndex(face)
+    normals = np.tile([1.0, 0.0, 0.0], (len(face), 1))
+    out = _observed_shift(face, index, normals, np.array([0.3, 0.4]), MoversConfig())
+    np.testing.assert_allclose(out, [0.3, 0.0], atol=1e-9)  # along the face (y) is not observed
+    corner = np.vstack([face, _plane_points(rng, (10.0, 1.0, 0.0), (0.0, 1.0, 0.0), size=2.0, n=400)])
+    cn = np.vstack([normals, np.tile([0.0, 1.0, 0.0], (400, 1))])
+    out = _observed_shift(corner, NNIndex(corner), cn, np.array([0.3, 0.4]), MoversConfig())
+    np.testing.assert_allclose(out, [0.3, 0.4], atol=1e-9)
+
+
+def test_only_object_sized_pieces_away_from_the_sensor_can_move():
+    cfg = MoversConfig()
+    rng = np.random.default_rng(2)
+    person = np.c_[rng.uniform(9.8, 10.2, 100), rng.uniform(-0.2, 0.2, 100), rng.uniform(0, 1.7, 100)]
+    assert _plausible(person, np.array([10.0, 0.0, 0.85, 1.0, 0.8, 1.7, 0.0]), cfg)
+    wall = np.c_[rng.uniform(5, 9, 100), np.full(100, 3.0), rng.uniform(0, 2, 100)]  # one face, 4 m long
+    assert not _plausible(wall, np.array([7.0, 3.0, 1.0, 4.0, 0.8, 2.0, 0.0]), cfg)
+    assert not _plausible(person - [9.0, 0.0, 0.0], np.array([1.0, 0.0, 0.85, 1.0, 0.8, 1.7, 0.0]), cfg)
+    assert not _plausible(person, np.array([10.0, 0.0, 2.0, 12.0, 3.0, 4.0, 0.0]), cfg)
+
+
+def test_a_small_box_with_a_motion_it_cannot_make_is_refitted_or_dropped():
+    rng = np.random.default_rng(3)
+    cfg = MoversConfig()
+    # A person-sized corner that walks 0.15 m in x between the scans.
+    src = np.vstack([_plane_points(rng, (10.0, 0.0, 0.8), (-1.0, 0.0, 0.0), 0.5, 150),
+                     _plane_points(rng, (10.25, -0.25, 0.8), (0.0, -1.0, 0.0), 0.5, 150)])
+    normals = np.vstack([np.tile([-1.0, 0.0, 0.0], (150, 1)), np.tile([0.0, -1.0, 0.0], (150, 1))])
+    tgt = src + [0.15, 0.0, 0.0]
+    box = np.array([10.1, -0.1, 0.8, 0.6, 0.6, 1.6, 0.0])
+    action, motion = _refit(src, box, np.array([0.0, 2.0, 1.5]), np.eye(4), NNIndex(tgt), normals, cfg,
+                            np.random.default_rng(0))
+    assert action == "move" and abs(motion[1] - 0.15) < 0.02
+    # Its target gone (nothing to match within reach): its impossible motion is dropped.
+    far = NNIndex(tgt + [0.0, 30.0, 0.0])
+    assert _refit(src, box, np.array([0.0, 2.0, 1.5]), np.eye(4), far, normals, cfg,
+                  np.random.default_rng(0))[0] == "drop"
