@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..frames import apply_transform
-from ..ops.boxes import PointTree, points_in_boxes
+from ..ops.boxes import PointTree, box_point_pairs, points_in_boxes
 from ..ops.knn import NNIndex
 from ..ops.planar_icp import apply_planar_motion, planar_icp
 from ..ops.robust import tukey_weights
@@ -107,7 +107,8 @@ def find_movers(
     movable = np.flatnonzero(free)
     tree = PointTree(points1[movable])  # every candidate's full-resolution rows come from it
     rects = [fit_rectangle(points1[grp], pad=0.3) for grp in groups]
-    cores = [movable[points_in_boxes(tree, r[None]) == 0] for r in rects]
+    b, q = box_point_pairs(tree, np.asarray(rects))  # sorted by box
+    cores = np.split(movable[q], np.searchsorted(b, np.arange(1, len(rects))))
     target, normals = _local_target(points2, points1, ego_T, rects + ([] if refits is None else list(refits[1])),
                                     config, sensor)
     if target is None:
@@ -253,7 +254,7 @@ def _candidates(points1, free, ground, sample_rows, ego_T, index, tgt_normals, h
     return [groups[g] for g in order], {i: hint_of[g] for i, g in enumerate(order) if g in hint_of}
 
 
-def _screen(points1, objects, hint_of, ego_T, index, normals, config, rng, per_object: int = 100):
+def _screen(points1, objects, hint_of, ego_T, index, normals, config, rng, per_object: int = 60):
     """``(shifts (G,2), passed (G,) bool)``: every candidate object's best x-y shift (by one batched
     translation ICP of at most ``per_object`` of its rows from no motion, and one from the hints)
     and whether it passes the gain test."""
@@ -269,16 +270,17 @@ def _screen(points1, objects, hint_of, ego_T, index, normals, config, rng, per_o
         return np.bincount(group, weights=d, minlength=G) / np.maximum(sizes, 1)
 
     base = cost(np.zeros((G, 2)))
-    best, best_cost = np.zeros((G, 2)), base.copy()
-    starts = [np.zeros((G, 2))]
+    best = _batched_shift_icp(warped, group, np.zeros((G, 2)), index, normals)
+    best_cost = cost(best)
     if hint_of:
-        h = np.zeros((G, 2))
-        for g, m in hint_of.items():
-            h[g] = m[1:3]
-        starts.append(h)
-    for start in starts:
-        shift = _batched_shift_icp(warped, group, start, index, normals)
-        c = cost(shift)
+        # From the hints too, on the hinted candidates' rows only.
+        hinted = np.array(sorted(hint_of))
+        on = np.isin(group, hinted)
+        local = np.searchsorted(hinted, group[on])
+        start = np.array([hint_of[g][1:3] for g in hinted], dtype=np.float64)
+        shift = np.zeros((G, 2))
+        shift[hinted] = _batched_shift_icp(warped[on], local, start, index, normals)
+        c = cost(np.where(np.isin(np.arange(G), hinted)[:, None], shift, best))
         better = c < best_cost
         best[better], best_cost[better] = shift[better], c[better]
     passed = (sizes >= config.min_points) & (base - best_cost >= config.min_gain) \
@@ -286,7 +288,7 @@ def _screen(points1, objects, hint_of, ego_T, index, normals, config, rng, per_o
     return best, passed
 
 
-def _batched_shift_icp(pts, group, start, index, normals, distances=(0.5, 0.25, 0.1), iterations: int = 8):
+def _batched_shift_icp(pts, group, start, index, normals, distances=(0.5, 0.2), iterations: int = 6):
     """One x-y shift per group of ``pts (P,3)``: robust point-to-plane ICP of all groups at once
     (one KD query per step), from ``start (G,2)``."""
     G = len(start)

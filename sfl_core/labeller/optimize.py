@@ -74,6 +74,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from ..ops.adam import Adam
 from ..ops.boxes import PointTree
 from ..ops.knn import NNIndex
 from ..ops.membership import box_candidates, soft_membership_gathered
@@ -376,8 +377,9 @@ def _setup(src, src_normals, tgt, tgt_normals, ego_T0, anchors, init_motion, ini
     return prob, params
 
 
-def _optimizer(params: _Params, config: OptimizeConfig) -> tuple[torch.optim.Adam, list[float]]:
-    """Adam over the parameter groups, and each group's base learning rate."""
+def _optimizer(params: _Params, config: OptimizeConfig) -> tuple[Adam, list[float]]:
+    """Adam over the parameter groups, and each group's base learning rate (the project's own
+    Adam: ``torch.optim`` costs 1.5 s of imports on a process's first fit, see :mod:`sfl_core.ops.adam`)."""
     groups = [
         {"params": [params.w_e, params.t_e], "lr": config.lr_ego},
         {"params": [params.off, params.logsize, params.dyaw], "lr": config.lr},
@@ -385,10 +387,10 @@ def _optimizer(params: _Params, config: OptimizeConfig) -> tuple[torch.optim.Ada
     ]
     if config.motion_solver == "adam":
         groups += [{"params": [params.tk], "lr": config.lr}, {"params": [params.theta], "lr": config.lr * 0.2}]
-    return torch.optim.Adam(groups, fused=True), [g["lr"] for g in groups]
+    return Adam(groups), [g["lr"] for g in groups]
 
 
-def _schedule(opt: torch.optim.Adam, base_lr: list[float], config: OptimizeConfig, it: int, alpha: float) -> float:
+def _schedule(opt: Adam, base_lr: list[float], config: OptimizeConfig, it: int, alpha: float) -> float:
     """Set this iteration's learning rates (polynomial decay); return its alpha (``anneal`` grows it)."""
     frac = it / max(config.iterations, 1)
     for g, lr0 in zip(opt.param_groups, base_lr):
@@ -627,7 +629,7 @@ def optimize_motion(
             moved = _refresh_matches(prob, params, match, Se, moved)
         terms = _losses(prob, params, match, Se, Ne, boxes, Re, moved)
 
-        opt.zero_grad(set_to_none=True)
+        opt.zero_grad()
         terms.total.backward()
         opt.step()
         value = float(terms.total.detach())
