@@ -30,7 +30,7 @@ from .labeller.distance import hidden_from_sensor, plane_residual, vertical_fov
 from .labeller.ego import estimate_ego, off_plane_part, polish_ego
 from .labeller.fit import MotionFit
 from .labeller.flow import box_transforms, ground_rises, rigid_flow, vertical_offsets
-from .labeller.keep import keep_boxes
+from .labeller.keep import assign_points, keep_boxes
 from .labeller.movers import find_movers
 from .labeller.optimize import optimize_motion
 from .ops.boxes import bev_iou
@@ -172,9 +172,16 @@ def estimate(
         if found.n:
             for j, rows in enumerate(found.rows):
                 point_box[rows] = len(tight) + j
+            # A mover's lowest rows (bumpers, tyres, feet) that the ground fit took move with it,
+            # as a kept box's do.
+            low = assign_points(pair.pc1, finite & ground1 & (point_box < 0), ground1, found.boxes,
+                                np.ones(found.n, bool), margin=cfg.keep.assign_margin,
+                                ground_reach=cfg.keep.ground_reach)
+            point_box[low >= 0] = len(tight) + low[low >= 0]
             tight = np.concatenate([tight, found.boxes])
             kept = np.concatenate([kept, np.ones(found.n, bool)])
-            counts = np.concatenate([counts, [len(r) for r in found.rows]]).astype(np.int64)
+            counts = np.concatenate([counts, np.bincount(low[low >= 0], minlength=found.n)
+                                     + [len(r) for r in found.rows]]).astype(np.int64)
             box_T = np.concatenate([box_T, box_transforms(res.ego_T, found.boxes, found.motion)])
             motion_prob = np.concatenate([motion_prob, np.full(found.n, cfg.movers.motion_prob)])
     timings["movers"] = time.perf_counter() - t
@@ -215,6 +222,7 @@ def estimate(
         info={
             "pair": pair.name, "n_grid_anchors": n_grid, "n_seeds": n_seeds, "n_movers": n_movers,
             "n_empty_dropped": int((~keep).sum()),
+            "n_fit_points": [int(len(prep.pc1)), int(len(prep.pc2))],
             "iterations": res.iterations,
             "alpha": res.alpha, "terms": res.terms, "ego_init": ego_report, "polish": polish_report,
             "ground_z": ground_z, "preprocess_timings": dict(prep.timings), "software": FIT_SOFTWARE,

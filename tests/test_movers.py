@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sfl_core.labeller.config import MoversConfig, resolve_labeller_config
-from sfl_core.labeller.movers import _batched_shift_icp, _observed_shift, _plausible, _refit
+from sfl_core.labeller.movers import _batched_shift_icp, _observed_shift, _plausible, _refit, _Views
 from sfl_core.ops import NNIndex
 
 
@@ -127,3 +127,50 @@ def test_a_small_box_with_a_motion_it_cannot_make_is_refitted_or_dropped():
     far = NNIndex(tgt + [0.0, 30.0, 0.0])
     assert _refit(src, box, np.array([0.0, 2.0, 1.5]), np.eye(4), far, normals, cfg,
                   np.random.default_rng(0))[0] == "drop"
+
+
+def test_a_short_face_with_free_ends_shows_its_motion_along_it():
+    rng = np.random.default_rng(4)
+    cfg = MoversConfig()
+    face = _plane_points(rng, (10.0, 0.0, 0.8), (1.0, 0.0, 0.0), size=1.0, n=300)  # a cyclist side-on
+    index, normals = NNIndex(face), np.tile([1.0, 0.0, 0.0], (len(face), 1))
+    shift = np.array([0.0, 0.3])
+    np.testing.assert_allclose(_observed_shift(face, index, normals, shift, cfg), [0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(_observed_shift(face, index, normals, shift, cfg, free_ends=lambda u: True),
+                               [0.0, 0.3], atol=1e-9)
+    np.testing.assert_allclose(_observed_shift(face, index, normals, shift, cfg, free_ends=lambda u: False),
+                               [0.0, 0.0], atol=1e-9)
+    # A step below min_motion along the unobserved direction stays unobserved.
+    tiny = np.array([0.0, 0.5 * cfg.min_motion])
+    np.testing.assert_allclose(_observed_shift(face, index, normals, tiny, cfg, free_ends=lambda u: True),
+                               [0.0, 0.0], atol=1e-9)
+
+
+def test_views_tell_an_objects_own_outline_from_an_occlusion_boundary():
+    rng = np.random.default_rng(5)
+    cfg = MoversConfig()
+    obj = _plane_points(rng, (10.0, 0.0, 0.8), (1.0, 0.0, 0.0), size=1.0, n=300)  # y in [-0.5, 0.5]
+    background = np.c_[np.full(2000, 25.0), rng.uniform(-6, 6, 2000), rng.uniform(-1, 3, 2000)]
+    u = np.array([0.0, 1.0])
+    free = _Views(np.vstack([obj, background]), np.vstack([obj, background]), np.zeros(3), cfg)
+    assert free.ends_free(obj, obj, u)
+    # A post 4 m in front of the object, on the rays just past its +y end: that end is an occlusion.
+    post = np.c_[np.full(400, 6.0), rng.uniform(0.31, 0.6, 400), rng.uniform(-0.5, 2.0, 400)]
+    cut = _Views(np.vstack([obj, post, background]), np.vstack([obj, post, background]), np.zeros(3), cfg)
+    assert not cut.ends_free(obj, obj, u)
+    # Longer than max_face_length along u: never counted.
+    long = obj * [1.0, cfg.max_face_length + 1.0, 1.0] + [0.0, 0.0, 0.0]
+    assert not free.ends_free(long, long, u)
+
+
+def test_views_measure_how_much_of_an_objects_old_place_the_target_hides():
+    rng = np.random.default_rng(6)
+    cfg = MoversConfig()
+    pole = np.c_[rng.uniform(14.9, 15.1, 200), rng.uniform(-0.1, 0.1, 200), rng.uniform(0, 2, 200)]
+    van = np.c_[np.full(3000, 8.0), rng.uniform(-2, 2, 3000), rng.uniform(-0.5, 2.5, 3000)]
+    open_view = _Views(pole, pole, np.zeros(3), cfg)
+    assert open_view.hidden_share(pole, 0.2) == 0.0
+    hidden = _Views(pole, np.vstack([van, pole[:0]]), np.zeros(3), cfg)
+    assert hidden.hidden_share(pole, 0.2) > 0.9
+    # The object's own new place a motion's length nearer does not count as hiding it.
+    assert _Views(pole, pole - [1.0, 0.0, 0.0], np.zeros(3), cfg).hidden_share(pole, 1.0) == 0.0

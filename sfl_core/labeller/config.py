@@ -378,6 +378,22 @@ class MoversConfig:
     """A direction is observed when the object's inlier normals give it at least this mean
     information (the mean squared normal component along it over the object's rows: a face
     across the direction gives about 1, surfaces parallel to it nothing)."""
+    end_band: float = 0.15
+    """Rows within this (m) of an object's extreme along a direction are its end there ..."""
+    end_probes: tuple[float, ...] = (0.25, 0.5)
+    """... probed this far (m) beyond it, along the sensor's rays ..."""
+    end_angle: float = 0.008
+    """... for returns within this angle (rad) of a probe's ray ..."""
+    end_margin: float = 0.5
+    """... at least this much (m) nearer than the probe: something in front hides the end ...;"""
+    end_occluded: float = 0.3
+    """... an end is the object's own silhouette when at most this share of its probes is hidden.
+    A direction the object's surfaces do not observe counts as observed when the object is at
+    most ``max_face_length`` long along it and both its ends are silhouettes in both scans."""
+    max_hidden: float = 0.5
+    """A motion is not kept when something in the target scan hides more than this share of the
+    object's old place: an object that vanished behind another is not known to have moved, and
+    its rows match whatever lies near (measured: a pole behind a passing van)."""
     max_yaw: float = 0.1
     """Largest turn (rad per scan) of a verified object ..."""
     yaw_length: float = 2.5
@@ -387,6 +403,9 @@ class MoversConfig:
     small_length: float = 1.2
     """An object whose footprint is shorter than this on both sides (m; a pedestrian, a stroller,
     a wheelchair, not the rear face of a car) ..."""
+    small_min_gain: float = 0.01
+    """... needs a gain of only this (m: a pedestrian's 0.1 m step lowers the mean distance of
+    rows that mostly slide along their own surface by little) ..."""
     small_max_motion: float = 0.8
     """... moves at most this far (m per scan; 8 m/s allows a cyclist whose box holds only its
     rider): a longer motion found for one matches it to another object of the target."""

@@ -13,13 +13,20 @@ pass looks at every object-sized piece of the scene again:
    moving (P_M at least ``hint_probability``) that the keep step dropped, with their motion.
 2. **Screen** (all candidates at once, on the sample): an x-y shift per candidate by robust
    point-to-plane ICP from no motion (and from the hint), kept when it lowers the candidate's
-   mean distance by ``min_gain`` and to at most ``max_ratio`` of it.
+   mean distance by ``min_gain`` (``small_min_gain`` for pedestrian-sized pieces) and to at most
+   ``max_ratio`` of it.
 3. **Verify** (the survivors, at full resolution): the object's rows inside its rectangle, the
    target's rows around it with their own normals, the same registration from the screen's
    shift, from no motion, from the hint and from a coarse translation grid, with a yaw for
    objects longer than ``yaw_length`` (at most ``max_yaw``); the same verdict, then the motion
    keeps only its components along directions the object's surfaces observe (a car side slides
-   along itself) and must still move the object at least ``min_motion``.
+   along itself; a short object whose ends along a direction are its own silhouette in both
+   scans, nothing nearer hiding them, shows that direction at its ends) and must still move the
+   object at least ``min_motion``; and the target scan must not hide more than ``max_hidden`` of
+   the object's old place behind something nearer (what vanished behind a passing van is not
+   known to have moved).
+4. **Ground rows** (in :func:`sfl_core.pipeline.estimate`): a found mover's lowest rows that the
+   ground fit took (feet, tyres, bumpers) move with it, as a kept box's do.
 """
 
 from __future__ import annotations
@@ -114,16 +121,17 @@ def find_movers(
     if target is None:
         return _none(n_refits)
     rng = np.random.default_rng(0)
+    ends = _Views(points1[np.isfinite(points1).all(axis=1) & ~ground1], points2, sensor, config)
     actions, new_motion = [], np.full((n_refits, 3), np.nan)
     for r in range(n_refits):
         rows, box, motion = refits[0][r], refits[1][r], refits[2][r]
-        action, m = _refit(points1[rows], box, motion, ego_T, target, normals, config, rng)
+        action, m = _refit(points1[rows], box, motion, ego_T, target, normals, config, rng, ends)
         actions.append(action)
         if m is not None:
             new_motion[r] = m
     if not groups:
         return Movers(np.zeros((0, 7)), np.zeros((0, 3)), (), np.zeros(0), tuple(actions), new_motion)
-    shifts, passed = _screen(points1, cores, hint_of, ego_T, target, normals, config, rng)
+    shifts, passed = _screen(points1, cores, rects, hint_of, ego_T, target, normals, config, rng)
     claimed = np.zeros(len(points1), bool)
     boxes, motions, taken_rows, gains = [], [], [], []
     for g in np.flatnonzero(passed):
@@ -134,7 +142,7 @@ def find_movers(
         box = fit_rectangle(points1[rows], pad=0.1)
         if not _plausible(points1[rows], box, config):
             continue
-        fitted = _verify(points1[rows], box, ego_T, target, normals, shifts[g], hint_of.get(g), config, rng)
+        fitted = _verify(points1[rows], box, ego_T, target, normals, shifts[g], hint_of.get(g), config, rng, ends)
         if fitted is None:
             continue
         motion, gain = fitted
@@ -254,7 +262,7 @@ def _candidates(points1, free, ground, sample_rows, ego_T, index, tgt_normals, h
     return [groups[g] for g in order], {i: hint_of[g] for i, g in enumerate(order) if g in hint_of}
 
 
-def _screen(points1, objects, hint_of, ego_T, index, normals, config, rng, per_object: int = 60):
+def _screen(points1, objects, rects, hint_of, ego_T, index, normals, config, rng, per_object: int = 60):
     """``(shifts (G,2), passed (G,) bool)``: every candidate object's best x-y shift (by one batched
     translation ICP of at most ``per_object`` of its rows from no motion, and one from the hints)
     and whether it passes the gain test."""
@@ -283,7 +291,8 @@ def _screen(points1, objects, hint_of, ego_T, index, normals, config, rng, per_o
         c = cost(np.where(np.isin(np.arange(G), hinted)[:, None], shift, best))
         better = c < best_cost
         best[better], best_cost[better] = shift[better], c[better]
-    passed = (sizes >= config.min_points) & (base - best_cost >= config.min_gain) \
+    gain = np.array([_min_gain(r, config, pad=0.3) for r in rects])
+    passed = (sizes >= config.min_points) & (base - best_cost >= gain) \
         & (best_cost <= config.max_ratio * base) & (np.linalg.norm(best, axis=1) >= config.min_motion)
     return best, passed
 
@@ -329,6 +338,9 @@ class _Fit:
     best_cost: float
     observed: np.ndarray
     cost: object
+    min_gain: float
+    hidden: float = 0.0
+    """The share of the object's old place the target scan hides (:meth:`_Views.hidden_share`)."""
 
     @property
     def gain(self) -> float:
@@ -336,7 +348,7 @@ class _Fit:
 
     def passes(self, config: MoversConfig) -> bool:
         """The verdict of the module docstring."""
-        return (self.gain >= config.min_gain and self.best_cost <= config.max_ratio * self.base
+        return (self.gain >= self.min_gain and self.hidden <= config.max_hidden and self.best_cost <= config.max_ratio * self.base
                 and float(np.hypot(*self.observed)) >= config.min_motion)
 
     @property
@@ -344,18 +356,19 @@ class _Fit:
         return np.array([self.best[0], self.observed[0], self.observed[1]])
 
 
-def _verify(pts, box, ego_T, index, normals, shift, hint, config, rng):
+def _verify(pts, box, ego_T, index, normals, shift, hint, config, rng, ends=None):
     """``(motion (3,), gain)`` of an object's full-resolution rows ``pts (P,3)`` (source frame)
     when a motion passes the verdict of the module docstring, else None."""
-    fit = _register(pts, box, ego_T, index, normals, shift, hint, config, rng)
+    fit = _register(pts, box, ego_T, index, normals, shift, hint, config, rng, ends)
     return (fit.motion, fit.gain) if fit is not None and fit.passes(config) else None
 
 
-def _register(pts, box, ego_T, index, normals, shift, hint, config, rng) -> _Fit | None:
+def _register(pts, box, ego_T, index, normals, shift, hint, config, rng, ends=None) -> _Fit | None:
     """Register an object's full-resolution rows ``pts (P,3)`` (source frame) onto the target
     (``index``, ``normals``: the full-resolution target rows and their normals) from no motion,
     ``shift`` (2,), ``hint`` (3,) or None and a coarse grid; None when the ego motion already
-    explains the rows (mean distance under ``min_gain``)."""
+    explains the rows (mean distance under ``min_gain``). ends: optional :class:`_Views` of
+    both scans (see :func:`_observed_shift`)."""
     if len(pts) > config.sample_points:
         pts = pts[rng.choice(len(pts), config.sample_points, replace=False)]
     warped = apply_transform(ego_T, pts, dtype=np.float64)  # (P, 3) target frame
@@ -391,16 +404,20 @@ def _register(pts, box, ego_T, index, normals, shift, hint, config, rng) -> _Fit
         c = cost(m)
         if c < best_cost:
             best, best_cost = m, c
-    observed = _observed_shift(apply_planar_motion(warped, centre, best), index, normals, best[1:], config)
-    return _Fit(base=base, best=best, best_cost=best_cost, observed=observed, cost=cost)
+    moved = apply_planar_motion(warped, centre, best)
+    free = None if ends is None else (lambda u: ends.ends_free(pts, moved, u))
+    observed = _observed_shift(moved, index, normals, best[1:], config, free_ends=free)
+    hidden = 0.0 if ends is None else ends.hidden_share(warped, float(np.hypot(best[1], best[2])))
+    return _Fit(base=base, best=best, best_cost=best_cost, observed=observed, cost=cost,
+                min_gain=_min_gain(box, config), hidden=hidden)
 
 
-def _refit(pts, box, motion, ego_T, index, normals, config, rng):
+def _refit(pts, box, motion, ego_T, index, normals, config, rng, ends=None):
     """What to do with a small kept box: ``("move", new motion (3,))`` when a registration at full
     resolution fits its rows clearly better than its own motion, ``("drop", None)`` when its own
     motion is one the object cannot make (a pedestrian matched to another object) and nothing
     better passes, else ``("keep", None)``."""
-    fit = _register(pts, box, ego_T, index, normals, np.asarray(motion[1:3]), motion, config, rng)
+    fit = _register(pts, box, ego_T, index, normals, np.asarray(motion[1:3]), motion, config, rng, ends)
     if fit is None:
         return "drop", None  # the ego motion explains the rows already
     own = fit.cost(np.asarray(motion, dtype=np.float64)) if np.hypot(motion[1], motion[2]) <= _max_motion(box, config) \
@@ -410,6 +427,14 @@ def _refit(pts, box, motion, ego_T, index, normals, config, rng):
     if not np.isfinite(own):
         return "drop", None
     return "keep", None
+
+
+def _min_gain(box: np.ndarray, config: MoversConfig, *, pad: float = 0.1) -> float:
+    """The gain (m) a motion of an object of rectangle ``box`` (its rows padded by ``pad``) must
+    bring: ``small_min_gain`` for pedestrian-sized ones, whose slow steps lower a mean distance
+    by little, else ``min_gain``."""
+    small = max(box[3], box[4]) - 2 * pad < config.small_length - 0.2
+    return config.small_min_gain if small else config.min_gain
 
 
 def _max_motion(box: np.ndarray, config: MoversConfig) -> float:
@@ -428,12 +453,16 @@ def _grid_starts(cost, reach: float, config, rng, n: int, keep: int = 2) -> list
     return [np.array([0.0, *grid[i]]) for i in np.argsort(scores, kind="stable")[:keep]]
 
 
-def _observed_shift(moved, index, normals, shift, config) -> np.ndarray:
+def _observed_shift(moved, index, normals, shift, config, *, free_ends=None) -> np.ndarray:
     """``shift (2,)`` without its components along directions the object's inliers do not observe.
 
     The information of a direction u is the mean of ``(n . u)^2`` over the moved rows, counting
     the rows whose point-to-plane residual is an inlier (below half the truncation): about 1 for
-    a face across u, 0 for surfaces parallel to it, which slide along u at no cost.
+    a face across u, 0 for surfaces parallel to it, which slide along u at no cost. A direction
+    without that information is still observed when ``free_ends(u)`` says the object is short
+    along u and both its ends along u are its own silhouette in both scans: a cyclist seen
+    side-on shows its motion along its face at its front and back, a wall piece cut out by a
+    passing car does not.
     """
     _, idx = index.query(moved, distance_upper_bound=config.tau)
     ok = idx < index.n
@@ -449,6 +478,56 @@ def _observed_shift(moved, index, normals, shift, config) -> np.ndarray:
     val, vec = np.linalg.eigh(info)
     out = np.zeros(2)
     for lam, u in zip(val, vec.T):
-        if lam >= config.min_information:
+        if lam >= config.min_information or (free_ends is not None and abs(float(u @ shift)) >= config.min_motion
+                                              and free_ends(u)):
             out += u * float(u @ shift)
     return out
+
+
+class _Views:
+    """What each scan saw along its sensor rays (:mod:`sfl_core.ops.occlusion`), for an object's
+    rows: whether its ends are its own outline, whether its old place is hidden. The ray indexes
+    of both scans are built on first use."""
+
+    def __init__(self, points1, points2, sensor, config: MoversConfig) -> None:
+        self._scans, self._rays, self.sensor, self.config = (points1, points2), None, sensor, config
+
+    @property
+    def rays(self):
+        from ..ops.occlusion import RayIndex
+
+        if self._rays is None:
+            self._rays = tuple(RayIndex(p, self.sensor) for p in self._scans)
+        return self._rays
+
+    def ends_free(self, src: np.ndarray, moved: np.ndarray, u: np.ndarray) -> bool:
+        """Whether an object (rows ``src (P,3)`` source frame, ``moved (P,3)`` target frame) is at
+        most ``max_face_length`` long along the x-y direction ``u`` and both its ends along it are
+        its own silhouette in both scans."""
+        if float(np.ptp(src[:, :2] @ u)) > self.config.max_face_length:
+            return False
+        return all(_ends_free(p, u, rays, self.config) for p, rays in zip((src, moved), self.rays))
+
+    def hidden_share(self, old: np.ndarray, motion: float) -> float:
+        """The share of an object's rows at their old place in the target frame ``old (P,3)`` (the
+        ego motion alone) that something in the target scan hides: a return along their ray
+        nearer by more than ``end_margin`` plus the object's own ``motion`` (m, so that the
+        object at its new place does not count)."""
+        return float(self.rays[1].nearer_along(old, angle=self.config.end_angle,
+                                               margin=self.config.end_margin + motion).mean())
+
+
+def _ends_free(pts: np.ndarray, u: np.ndarray, rays, config: MoversConfig, per_end: int = 8) -> bool:
+    """Whether nothing nearer hides the space just beyond either end of ``pts (P,3)`` along the
+    x-y direction ``u``: at most ``end_occluded`` of the probes a little beyond each end (at a few
+    heights) have a return in front of them."""
+    s = pts[:, :2] @ u
+    step = np.array([u[0], u[1], 0.0])
+    for sign, edge in ((-1.0, s.min()), (1.0, s.max())):
+        end = pts[np.abs(s - edge) < config.end_band]
+        end = end[np.argsort(end[:, 2], kind="stable")]
+        end = end[np.unique(np.linspace(0, len(end) - 1, min(len(end), per_end)).astype(np.int64))]
+        probes = np.concatenate([end + sign * d * step for d in config.end_probes])
+        if rays.nearer_along(probes, angle=config.end_angle, margin=config.end_margin).mean() > config.end_occluded:
+            return False
+    return True

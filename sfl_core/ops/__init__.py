@@ -5,6 +5,7 @@ One op family per module, numpy in and out:
 - :mod:`sfl_core.ops.boxes`: the box layout ``(K, 7) = [cx, cy, cz, l, w, h, yaw]`` (drawn there),
   corners, points in boxes, bird's-eye-view IoU and NMS, tightening.
 - :mod:`sfl_core.ops.knn`: a KD-tree nearest-neighbour index.
+- :mod:`sfl_core.ops.occlusion`: returns along (about) the same sensor ray, nearer: what hides a point.
 - :mod:`sfl_core.ops.planar_icp`: point-to-plane ICP over a planar rigid motion.
 - :mod:`sfl_core.ops.robust`: Tukey's biweight of residuals.
 - :mod:`sfl_core.ops.so3`: SO(3) exp/log, SE(3) helpers.
@@ -28,6 +29,7 @@ from .boxes import points_to_box_frame as points_to_box_frame
 from .boxes import tighten_boxes as tighten_boxes
 from .boxes import yaw_to_matrix as yaw_to_matrix
 from .knn import NNIndex as NNIndex
+from .occlusion import RayIndex as RayIndex
 from .knn import nearest as nearest
 from .planar_icp import apply_planar_motion as apply_planar_motion
 from .planar_icp import planar_icp as planar_icp
@@ -46,6 +48,7 @@ from .so3 import yaw_rotation as yaw_rotation
 
 __all__ = [
     "NNIndex",
+    "RayIndex",
     "bev_corners",
     "bev_iou",
     "bev_nms",
