@@ -104,6 +104,23 @@ def parse_ids(tokens: List[str] | str) -> list[int]:
     return list(dict.fromkeys(out))
 
 
+def parse_point_count(text: str | int | None, *, minimum: int) -> int | str | None:
+    """A ``--points`` value: None (the default), ``"all"`` or an integer >= ``minimum``
+    (``ValueError`` with a sentence otherwise)."""
+    if text is None or isinstance(text, int):
+        value = text
+    elif str(text).strip().lower() == "all":
+        return "all"
+    else:
+        try:
+            value = int(str(text).strip())
+        except ValueError:
+            raise ValueError(f"--points must be a number of points or 'all', got {text!r}") from None
+    if value is not None and value < minimum:
+        raise ValueError(f"--points must be at least {minimum} (or 'all' for every point), got {value}")
+    return value
+
+
 def _user_name(getpass) -> str:
     try:
         return getpass.getuser()
@@ -294,7 +311,7 @@ def export(
     approved_only: bool = typer.Option(True, "--approved-only/--all", help="Only accepted pairs (default), or every labelled one."),
     variants: int = typer.Option(1, "--variants", min=1, max=100, help="Augmented samples per pair."),
     augment: str = typer.Option("paper", "--augment", help="Augmentation preset: paper, none or traditional."),
-    points: int = typer.Option(8192, "--points", min=0, help="Points per sample (0 = all in the scoring region)."),
+    points: str = typer.Option("8192", "--points", help="Points per sample, or 'all' for every row of the scoring region (0 means all too)."),
     format: str = typer.Option("npz", "--format", help="npz or kitti-sf."),
     seed: int = typer.Option(0, "--seed", min=0, help="Base seed of the augmentation and sampling."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT when it holds an earlier sfl export."),
@@ -309,8 +326,9 @@ def export(
         if from_manifest is not None:
             report = export_from_manifest(from_manifest, out, project=store.root, overwrite=overwrite)
         else:
+            n = parse_point_count(points, minimum=0)
             options = ExportOptions(approved_only=approved_only, variants=variants, augment=augment,
-                                    points=points, format=format, seed=seed)
+                                    points=0 if n == "all" else n, format=format, seed=seed)
             with progress_bar("export", unit="pairs", enabled=not as_json) as bar:
                 report = export_project(store, out, options, overwrite=overwrite, on_progress=bar)
     if as_json:
@@ -419,7 +437,8 @@ def estimate(
         None, "--preset",
         help="Labeller preset: kitti, argoverse2, nuscenes or fast (default: from the input's format)."),
     frame: str = typer.Option("lidar", "--frame", help="Frame of the input AND output: lidar (z up) or camera (y down, z forward)."),
-    points: Optional[int] = typer.Option(None, "--points", min=64, help="Points sampled per scan for the fit (preset default 8192)."),
+    points: Optional[str] = typer.Option(
+        None, "--points", help="Points sampled per scan for the fit (preset default 8192), or 'all' for every non-ground row."),
     iters: Optional[int] = typer.Option(None, "--iters", min=0, help="Maximum optimiser iterations."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the point sampling."),
     threads: int = typer.Option(1, "--threads", min=1, help="torch threads (batch runs use one per process)."),
@@ -436,7 +455,7 @@ def estimate(
     with _errors_end_in_one_line():
         line = run_estimate(
             source=source, target=target, pair=pair, out=out, preset=preset, frame=frame,
-            points=points, iters=iters, seed=seed, threads=threads,
+            points=parse_point_count(points, minimum=64), iters=iters, seed=seed, threads=threads,
         )
     typer.echo(line)
 

@@ -14,8 +14,8 @@ def _with_overrides(preset: str, *, points, iters, seed):
 
     cfg = resolve_labeller_config(preset)
     pre, opt = cfg.preprocess, cfg.optimize
-    if points is not None:
-        pre = dataclasses.replace(pre, n_points=points)
+    if points is not None:  # "all": no sampling, every non-ground row in the crop
+        pre = dataclasses.replace(pre, n_points=None if points == "all" else points)
     if seed is not None:
         pre = dataclasses.replace(pre, seed=seed)
     if iters is not None:
@@ -70,6 +70,7 @@ def run_estimate(*, source, target, pair, out, preset, frame, points, iters, see
     """Load, fit, save; return the one-line summary. Raises ValueError/FileNotFoundError on bad input.
 
     preset: a labeller preset name, or None to pick one from the input's format (:func:`default_preset`).
+    points: None (the preset's sample size), a number of points per scan, or ``"all"``.
     """
     import torch
 

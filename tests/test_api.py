@@ -260,6 +260,12 @@ def test_export_from_the_api_writes_the_files(client, projects):
     assert "already exists" in _error(client.post("/api/projects/demo/exports", json={"name": "first"}), 409)
     again = client.post("/api/projects/demo/exports", json={"name": "first", "overwrite": True})
     assert _wait_job(client, again.json()["id"])["state"] == "done"
+    _error(client.post("/api/projects/demo/exports", json={"name": "ok", "points": "most"}), 422)
+    _error(client.post("/api/projects/demo/exports", json={"name": "ok", "points": -1}), 422)
+    every = client.post("/api/projects/demo/exports", json={"name": "every", "points": "all"})
+    assert _wait_job(client, every.json()["id"])["state"] == "done"
+    with np.load(projects / "demo" / "exports" / "every" / "000001_000.npz") as z:
+        assert len(z["pc1"]) > 512
 
 
 def test_optimise_job_records_a_new_fit_and_cancel(client, projects):

@@ -226,3 +226,25 @@ def test_estimate_picks_its_preset_from_the_input_format(tmp_path):
                               "--points", "512"])
     assert res.exit_code == 0, res.output
     assert res.output.strip().endswith("preset kitti")
+
+
+def test_estimate_points_all_fits_every_non_ground_row(tmp_path):
+    from app.cli import parse_point_count
+    from sfl_core.synthetic import simulate_pair
+
+    assert parse_point_count("all", minimum=64) == "all" and parse_point_count(" ALL ", minimum=0) == "all"
+    assert parse_point_count("512", minimum=64) == 512 and parse_point_count(None, minimum=64) is None
+    with pytest.raises(ValueError, match="at least 64"):
+        parse_point_count("10", minimum=64)
+    src, tgt = _write_bins(tmp_path, simulate_pair("tiny", seed=2).pair)
+    out = tmp_path / "all.npz"
+    res = runner.invoke(app, ["estimate", str(src), str(tgt), "--out", str(out), "--preset", "fast", "--iters", "5",
+                              "--points", "all"])
+    assert res.exit_code == 0, res.output
+    from sfl_core.labeller.fit import load_fit
+
+    n_src, _ = load_fit(out).info["n_fit_points"]
+    assert n_src > 2048  # the fast preset samples 2048 rows per scan; all takes every non-ground one
+    for bad, why in (("lots", "a number of points or 'all'"), ("0", "at least 64")):
+        res = runner.invoke(app, ["estimate", str(src), str(tgt), "--out", str(out), "--points", bad])
+        assert res.exit_code == 2 and why in res.output and "Traceback" not in res.output

@@ -177,6 +177,15 @@ def test_export_command_json_and_nothing_to_export(project, tmp_path):
     res = runner.invoke(app, ["export", str(project.root), str(tmp_path / "k"), "--all", "--format", "kitti-sf",
                               "--points", "256", "--variants", "2"])
     assert res.exit_code == 0 and "exported 6 samples of 3 pairs (kitti-sf)" in res.output
+    counts = []
+    for word in ("all", "0"):
+        res = runner.invoke(app, ["export", str(project.root), str(tmp_path / f"p{word}"), "--points", word, "--json"])
+        assert res.exit_code == 0, res.output
+        manifest = json.loads((tmp_path / f"p{word}" / "manifest.json").read_text())
+        counts.append([s["n_points"] for s in manifest["samples"]])
+    assert counts[0] == counts[1] and min(counts[0]) > 512
+    res = runner.invoke(app, ["export", str(project.root), str(tmp_path / "x"), "--points", "some"])
+    assert res.exit_code == 2 and "'all'" in res.output
     res = runner.invoke(app, ["export", str(project.root), str(tmp_path / "x"), "--augment", "wild"])
     assert res.exit_code == 2 and "unknown augment preset 'wild'" in res.output
     with Store.create(tmp_path / "empty") as empty:

@@ -33,5 +33,5 @@ def create_export(state: StateDep, project: str, body: ExportCreate) -> dict:
     from app.export import ExportOptions
 
     options = ExportOptions(approved_only=body.approved_only, variants=body.variants, augment=body.augment,
-                            points=body.points, format=body.format, seed=body.seed)
+                            points=0 if body.points == "all" else body.points, format=body.format, seed=body.seed)
     return state.jobs.start_export(project, body.name, options, overwrite=body.overwrite)

@@ -6,7 +6,7 @@ extra keys the store adds later pass through unchanged.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -176,7 +176,8 @@ class ExportCreate(BaseModel):
     approved_only: bool = True
     variants: int = Field(1, ge=1, le=100)
     augment: str = "paper"
-    points: int = Field(8192, ge=0, le=1_000_000)
+    points: Union[Annotated[int, Field(ge=0, le=1_000_000)], Literal["all"]] = Field(
+        8192, description="source rows per sample, or 'all' for every row of the scoring region (0 means all too)")
     format: Literal["npz", "kitti-sf"] = "npz"
     seed: int = Field(0, ge=0, le=2**32 - 1)
     overwrite: bool = False
