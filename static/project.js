@@ -30,6 +30,7 @@ async function loadSummary(withJobs = true) {
   }, el("div", { class: "n" }, s.counts[st]), el("div", { class: "muted" }, st))));
   document.getElementById("means").textContent =
     `${s.pairs} pairs, ${s.with_gt} with ground truth · mean quality ${fmt(s.mean_quality)} m · mean EPE3D ${fmt(s.mean_epe3d)} m · ` +
+    (s.mdyn === null || s.mdyn === undefined ? "" : `mDyn ${fmt(s.mdyn)} (AV2 challenge, pooled) · `) +
     `${s.reviews} reviews · ${s.exports} exports`;
   const pending = s.counts.new + s.counts.failed;
   document.getElementById("pending-count").textContent = `${pending} pending (new or failed)`;
@@ -113,9 +114,10 @@ async function loadPairs() {
     el("td", {}, el("a", { class: "pair", href: `/projects/${encodeURIComponent(project)}/pairs/${r.id}` }, r.name)),
     el("td", {}, el("span", { class: `badge ${r.status}` }, r.status)),
     el("td", { class: "num" }, fmt(r.quality)), el("td", { class: "num" }, fmt(r.epe3d)),
+    el("td", { class: "num" }, fmt(r.mdyn)),
     el("td", {}, r.has_gt ? "yes" : ""), el("td", { class: "muted" }, r.preset),
     el("td", { class: "muted" }, (r.updated_at || "").replace("T", " ").slice(0, 19)))));
-  if (!page.items.length) body.append(el("tr", {}, el("td", { colspan: "8", class: "muted" }, "No pair matches.")));
+  if (!page.items.length) body.append(el("tr", {}, el("td", { colspan: "9", class: "muted" }, "No pair matches.")));
   const pages = Math.max(1, Math.ceil(page.total / view.limit));
   document.getElementById("total").textContent = `(${page.total} matching)`;
   document.getElementById("page").textContent = `page ${Math.floor(view.offset / view.limit) + 1} of ${pages}`;

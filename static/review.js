@@ -86,6 +86,14 @@ function render(p) {
   if (p.has_gt) {
     rows.push(["EPE3D", `${fmt(p.epe3d)} m`], ["Acc3D strict", fmt(m.acc3d_strict)], ["Acc3D relax", fmt(m.acc3d_relax)],
       ["outliers (GT)", fmt(m.outliers)], ["EPE dynamic", fmt(m.epe_dynamic)], ["EPE static", fmt(m.epe_static)], ["EPE three-way", fmt(m.epe_threeway)]);
+    if (m.mdyn !== undefined) {
+      // The Argoverse 2 challenge metric: each meta-class's dynamic normalised EPE (1.0 = no motion labelled).
+      const classes = [["CAR", "dyn_car"], ["OTHER_VEHICLES", "dyn_other_vehicles"], ["PEDESTRIAN", "dyn_pedestrian"],
+        ["WHEELED_VRU", "dyn_wheeled_vru"]].filter(([, k]) => m[k] !== null && m[k] !== undefined);
+      rows.push(["mDyn (AV2)", `${fmt(m.mdyn)} (mean dynamic normalised EPE, lower is better)`],
+        ...classes.map(([name, k]) => [`  ${name}`, fmt(m[k])]),
+        ["three-way FD / FS / BS", `${fmt(m.epe_fg_dynamic)} / ${fmt(m.epe_fg_static)} / ${fmt(m.epe_bg_static)} m`]);
+    }
   } else rows.push(["ground truth", "none"]);
   dl("scores", rows);
   const r = p.review;

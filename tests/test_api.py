@@ -110,6 +110,9 @@ def test_pairs_paging_sorting_and_filters(client):
     assert client.get(base, params={"q": "%"}).json()["total"] == 0  # LIKE wildcards are literal
     by_epe = client.get(base, params={"sort": "epe", "desc": True}).json()["items"]
     assert by_epe[0]["epe3d"] == epe[-1]
+    # The challenge metric of each labelled pair (the tiny scenes carry classes and ego motion).
+    mdyn = [r["mdyn"] for r in client.get(base, params={"sort": "mdyn"}).json()["items"]]
+    assert all(m is not None and m >= 0 for m in mdyn[:2]) and mdyn[0] <= mdyn[1] and mdyn[2] is None
 
 
 def test_one_pair_and_its_fits(client):

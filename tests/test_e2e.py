@@ -118,6 +118,9 @@ def test_review_walkthrough(browser, server):
     # Review view: the 3D canvas shows the layers in their colours.
     page.locator("tr.row").first.locator("a.pair").click()
     page.wait_for_selector("body[data-ready='1']")
+    # The quality panel shows the Argoverse 2 challenge metric of a pair with classes.
+    scores = page.locator("#scores").inner_text()
+    assert "mDyn (AV2)" in scores and "three-way FD / FS / BS" in scores, scores
     frame = page.frame_locator("#viewer")
     number = frame.locator("xpath=//label[normalize-space(.)='Ego translation noise (m)']"
                            "/ancestor::div[contains(@class,'mantine-Flex-root')][1]"

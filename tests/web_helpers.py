@@ -41,9 +41,8 @@ def oracle_fit(sim, noise_m: float = 0.0, seed: int = 0):
 
 def record_fit(store: Store, pair_id: int, sim, noise_m: float = 0.0) -> dict:
     """Record an oracle fit of pair ``pair_id`` as its current fit (files, quality, EPE); the fit row."""
-    from app.labelling import PairResult
+    from app.labelling import PairResult, fit_metrics
     from app.pair_io import write_fit_files
-    from sfl_core.metrics import evaluation_mask, scene_flow_metrics
     from sfl_core.quality import label_quality
 
     pair = sim.pair
@@ -51,11 +50,11 @@ def record_fit(store: Store, pair_id: int, sim, noise_m: float = 0.0) -> dict:
     row = store.fits.begin(pair_id, job_id=None, preset="fast")
     digest = write_fit_files(fit, store.project_file(row["path"]), store.project_file(row["ground_path"]))
     q = label_quality(pair.pc1, fit, pair.pc2, ground=pair.ground1)
-    m = scene_flow_metrics(fit.flow, pair.flow, mask=evaluation_mask(pair.pc1, ground=pair.ground1))
+    m = fit_metrics(pair, fit)  # as a labelling job records it, the challenge metric included
     store.fits.finish(row["id"], PairResult(
         pair_id=pair_id, fit_id=row["id"], ok=True, config=fit.config, checksum=digest, final_loss=0.2,
         quality=q.quality, outlier_share=q.outlier_share, n_boxes=len(fit.boxes), n_kept=fit.n_kept,
-        n_dynamic=int(fit.dynamic.sum()), epe3d=m["epe3d"], metrics=m, seconds=0.0, worker="test",
+        n_dynamic=int(fit.dynamic.sum()), epe3d=m["epe3d"], mdyn=m.get("mdyn"), metrics=m, seconds=0.0, worker="test",
     ).to_dict())
     return store.fits.get(row["id"])
 

@@ -32,6 +32,8 @@ class PairPublic(_Row):
     quality: float | None = Field(None, description="mean capped NN distance of the warped source to the target, m (lower is better)")
     outlier_share: float | None = None
     epe3d: float | None = Field(None, description="end-point error against ground truth, m (pairs with GT)")
+    mdyn: float | None = Field(None, description="the Argoverse 2 challenge's mean dynamic normalised EPE "
+                                                 "(pairs with GT classes and ego motion; lower is better)")
     error: str | None = None
     updated_at: str
 
