@@ -8,7 +8,15 @@ import numpy as np
 import pytest
 
 from sfl_core.labeller.config import MoversConfig, resolve_labeller_config
-from sfl_core.labeller.movers import _batched_shift_icp, _observed_shift, _plausible, _refit, _Views
+from sfl_core.labeller.movers import (
+    _batched_shift_icp,
+    _GroundHeight,
+    _object_rows,
+    _observed_shift,
+    _plausible,
+    _refit,
+    _Views,
+)
 from sfl_core.ops import NNIndex
 
 
@@ -158,9 +166,11 @@ def test_views_tell_an_objects_own_outline_from_an_occlusion_boundary():
     post = np.c_[np.full(400, 6.0), rng.uniform(0.31, 0.6, 400), rng.uniform(-0.5, 2.0, 400)]
     cut = _Views(np.vstack([obj, post, background]), np.vstack([obj, post, background]), np.zeros(3), cfg)
     assert not cut.ends_free(obj, obj, u)
-    # Longer than max_face_length along u: never counted.
-    long = obj * [1.0, cfg.max_face_length + 1.0, 1.0] + [0.0, 0.0, 0.0]
-    assert not free.ends_free(long, long, u)
+    # Longer than the limit along u: not counted; a car's length passes the movers' own limit.
+    car = np.c_[np.full(400, 10.0), rng.uniform(-2.0, 2.0, 400), rng.uniform(0.2, 1.5, 400)]
+    cars = _Views(np.vstack([car, background]), np.vstack([car, background]), np.zeros(3), cfg)
+    assert not cars.ends_free(car, car, u)  # max_face_length (2.5 m) by default
+    assert cars.ends_free(car, car, u, max_length=cfg.end_length)
 
 
 def test_views_measure_how_much_of_an_objects_old_place_the_target_hides():
@@ -174,3 +184,34 @@ def test_views_measure_how_much_of_an_objects_old_place_the_target_hides():
     assert hidden.hidden_share(pole, 0.2) > 0.9
     # The object's own new place a motion's length nearer does not count as hiding it.
     assert _Views(pole, pole - [1.0, 0.0, 0.0], np.zeros(3), cfg).hidden_share(pole, 1.0) == 0.0
+
+
+def _exact_pieces(pts, eps):
+    """Connected pieces of rows closer than ``eps``, every pair compared (the oracle)."""
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial.distance import cdist
+
+    return connected_components(cdist(pts, pts) < eps, directed=False)[1]
+
+
+def test_object_rows_hold_every_row_the_exact_pieces_join():
+    rng = np.random.default_rng(7)
+    cfg = MoversConfig()
+    # A dense car-sized block, a second block 0.5 m away (joins), a third 1.5 m away (does not),
+    # and the ground under them.
+    blocks = [rng.uniform([8, -1, 0.2], [12, 1, 1.5], (900, 3)), rng.uniform([12.5, -1, 0.2], [13.5, 1, 1.5], (200, 3)),
+              rng.uniform([15, -1, 0.2], [16, 1, 1.5], (200, 3))]
+    ground = np.c_[rng.uniform(5, 20, (800, 2)) * [1, 0.3], np.zeros(800)]
+    pts = np.vstack(blocks + [ground])
+    is_ground = np.r_[np.zeros(1300, bool), np.ones(800, bool)]
+    movable = np.flatnonzero(~is_ground)
+    from sfl_core.ops.boxes import PointTree
+
+    rect = np.array([10.0, 0.0, 0.85, 4.0, 2.0, 1.3, 0.0])
+    got = _object_rows(pts, movable, PointTree(pts[movable]), _GroundHeight(pts, is_ground), rect, cfg)
+    labels = _exact_pieces(pts[movable], cfg.segment_eps)
+    inside = np.abs(pts[movable, 0] - 10.0) < 2.0
+    want = movable[np.isin(labels, np.unique(labels[inside]))]
+    assert set(want) <= set(got)  # pieces only grow
+    assert set(got) <= set(range(1100))  # the far block stays apart
+    assert 900 <= len(got) <= 1100

@@ -389,7 +389,10 @@ class MoversConfig:
     end_occluded: float = 0.3
     """... an end is the object's own silhouette when at most this share of its probes is hidden.
     A direction the object's surfaces do not observe counts as observed when the object is at
-    most ``max_face_length`` long along it and both its ends are silhouettes in both scans."""
+    most ``end_length`` long along it and both its ends are silhouettes in both scans."""
+    end_length: float = 6.0
+    """The silhouette-ends rule of ``end_occluded`` holds for objects up to this long (m) along
+    the direction (a car beside the sensor shows its side and roof, both along its motion)."""
     max_hidden: float = 0.5
     """A motion is not kept when something in the target scan hides more than this share of the
     object's old place: an object that vanished behind another is not known to have moved, and

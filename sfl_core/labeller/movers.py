@@ -221,9 +221,19 @@ def _object_rows(points1, movable, tree, ground, rect, config, reach: float = 2.
     if len(near) == 0:
         return near
     inside = points_in_boxes(points1[near], rect[None]) == 0
-    pairs = cKDTree(points1[near]).query_pairs(config.segment_eps, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(near), len(near)))
+    # Rows a few cm apart join anyway: connect one row per small voxel (a car beside the sensor
+    # has 20k rows and millions of pairs within ``segment_eps``), then give each row its voxel's
+    # piece. Voxels join within ``segment_eps`` plus a voxel's diagonal, so that every pair of
+    # rows closer than ``segment_eps`` still joins (a piece only grows, and a grown piece is less
+    # often a plausible mover).
+    cell = config.segment_eps / 10.0
+    keys, voxel = np.unique(np.floor(points1[near] / cell).astype(np.int64), axis=0, return_inverse=True)
+    voxel = voxel.reshape(-1)
+    centres = (keys + 0.5) * cell  # within half a diagonal of each of the voxel's rows
+    pairs = cKDTree(centres).query_pairs(config.segment_eps + np.sqrt(3.0) * cell, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(keys), len(keys)))
     _, labels = connected_components(graph, directed=False)
+    labels = labels[voxel]
     return np.sort(near[np.isin(labels, np.unique(labels[inside]))])
 
 
@@ -348,7 +358,8 @@ class _Fit:
 
     def passes(self, config: MoversConfig) -> bool:
         """The verdict of the module docstring."""
-        return (self.gain >= self.min_gain and self.hidden <= config.max_hidden and self.best_cost <= config.max_ratio * self.base
+        return (self.gain >= self.min_gain and self.hidden <= config.max_hidden
+                and self.best_cost <= config.max_ratio * self.base
                 and float(np.hypot(*self.observed)) >= config.min_motion)
 
     @property
@@ -405,7 +416,7 @@ def _register(pts, box, ego_T, index, normals, shift, hint, config, rng, ends=No
         if c < best_cost:
             best, best_cost = m, c
     moved = apply_planar_motion(warped, centre, best)
-    free = None if ends is None else (lambda u: ends.ends_free(pts, moved, u))
+    free = None if ends is None else (lambda u: ends.ends_free(pts, moved, u, max_length=config.end_length))
     observed = _observed_shift(moved, index, normals, best[1:], config, free_ends=free)
     hidden = 0.0 if ends is None else ends.hidden_share(warped, float(np.hypot(best[1], best[2])))
     return _Fit(base=base, best=best, best_cost=best_cost, observed=observed, cost=cost,
@@ -500,11 +511,12 @@ class _Views:
             self._rays = tuple(RayIndex(p, self.sensor) for p in self._scans)
         return self._rays
 
-    def ends_free(self, src: np.ndarray, moved: np.ndarray, u: np.ndarray) -> bool:
+    def ends_free(self, src: np.ndarray, moved: np.ndarray, u: np.ndarray, *, max_length: float | None = None) -> bool:
         """Whether an object (rows ``src (P,3)`` source frame, ``moved (P,3)`` target frame) is at
-        most ``max_face_length`` long along the x-y direction ``u`` and both its ends along it are
-        its own silhouette in both scans."""
-        if float(np.ptp(src[:, :2] @ u)) > self.config.max_face_length:
+        most ``max_length`` (default ``max_face_length``) long along the x-y direction ``u`` and
+        both its ends along it are its own silhouette in both scans."""
+        limit = self.config.max_face_length if max_length is None else max_length
+        if float(np.ptp(src[:, :2] @ u)) > limit:
             return False
         return all(_ends_free(p, u, rays, self.config) for p, rays in zip((src, moved), self.rays))
 
