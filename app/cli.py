@@ -284,6 +284,7 @@ def review(
     args: List[str] = typer.Argument(..., metavar="PAIR... accept|reject", help="Pair ids (3, 3-7, 1,4) then the decision."),
     note: str = typer.Option("", "--note", help="A note kept with the decision."),
     reviewer: Optional[str] = typer.Option(None, "--reviewer", help="Reviewer name (default: your user name)."),
+    fit: Optional[int] = typer.Option(None, "--fit", min=1, help="The fit you judged (one pair): refused when the pair's current fit is another."),
     as_json: bool = typer.Option(False, "--json", help="Print the recorded reviews as JSON."),
 ) -> None:
     """Accept or reject pairs without the web tool (several ids at once; the latest decision wins)."""
@@ -297,7 +298,7 @@ def review(
     except ValueError as exc:
         _fail(str(exc), as_json=as_json)
     with _project(project, as_json=as_json) as store:
-        rows = store.reviews.add(ids, args[-1], reviewer=reviewer or _user_name(getpass), note=note)
+        rows = store.reviews.add(ids, args[-1], reviewer=reviewer or _user_name(getpass), note=note, fit_id=fit)
     if as_json:
         _emit("review", {"reviews": rows})
     else:

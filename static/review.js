@@ -52,7 +52,7 @@ async function decide(decision) {
   localStorage.setItem("sfl-reviewer", reviewer);
   try {
     const res = await api("POST", `${base}/pairs/${pairId}/reviews`,
-      { decision, reviewer, note: document.getElementById("note").value });
+      { decision, reviewer, note: document.getElementById("note").value, fit_id: pair.fit_id ?? null });
     showError("");
     showNotice(`${decision === "accept" ? "Accepted" : "Rejected"} pair ${pairId}.`);
     document.body.dataset.decision = decision;

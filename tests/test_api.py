@@ -242,6 +242,20 @@ def test_reviews_save_at_once_and_the_queue_is_worst_first(client, projects):
     assert client.get("/api/projects/demo/pairs/3").json()["status"] == "new"  # all or none
 
 
+def test_a_decision_names_the_fit_it_judged(client):
+    better = client.get("/api/projects/demo/pairs", params={"sort": "quality"}).json()["items"][0]["id"]
+    # A decision names the fit it judged: a stale one is a 409 and records nothing.
+    fit = client.get(f"/api/projects/demo/pairs/{better}").json()["fit_id"]
+    stale = _error(client.post(f"/api/projects/demo/pairs/{better}/reviews",
+                               json={"decision": "accept", "reviewer": "cy", "fit_id": fit + 100}), 409)
+    assert f"its current one is fit #{fit}" in stale and "nothing was recorded" in stale
+    assert client.get(f"/api/projects/demo/pairs/{better}/reviews").json()["reviews"] == []
+    ok = client.post(f"/api/projects/demo/pairs/{better}/reviews", json={"decision": "accept", "reviewer": "cy", "fit_id": fit})
+    assert ok.status_code == 201 and ok.json()["review"]["fit_id"] == fit
+    _error(client.post("/api/projects/demo/reviews", json={"pair_ids": [better], "decision": "accept", "reviewer": "cy",
+                                                          "fit_id": fit}), 422)  # one pair at a time
+
+
 def test_export_from_the_api_writes_the_files(client, projects):
     assert "no accepted pairs" in _error(client.post("/api/projects/demo/exports", json={"name": "x"}), 409)
     client.post("/api/projects/demo/pairs/1/reviews", json={"decision": "accept", "reviewer": "ann"})

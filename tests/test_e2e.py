@@ -163,8 +163,26 @@ def test_review_walkthrough(browser, server):
         time.sleep(0.5)
     page.screenshot(path=str(ARTIFACTS / "e2e" / "review-preview.png"))
 
-    # Accept with the button; the page moves on to the next pair, which the "r" key rejects.
+    # Re-labelled behind the page's back: Accept names the fit it showed and is refused, and
+    # the page says so; after a reload the decision goes through.
+    from web_helpers import record_fit
+
+    from sfl_core.synthetic import simulate_pair
+
+    with Store.open(root) as store:
+        shown = store.pairs.get(worst)["fit_id"]
+        record_fit(store, worst, simulate_pair("tiny", seed=worst))
     page.fill("#reviewer", "e2e")
+    page.click("#accept")
+    page.wait_for_function("document.getElementById('error').textContent.includes('changed since you looked')")
+    assert f"you judged fit #{shown}" in page.locator("#error").inner_text()
+    with Store.open(root) as store:
+        assert store.reviews.select(worst) == [] and store.pairs.get(worst)["status"] == "labelled"
+    page.reload()
+    page.wait_for_selector("body[data-ready='1']")
+    assert page.locator("#reviewer").input_value() == "e2e"  # the reviewer's name is remembered
+
+    # Accept with the button; the page moves on to the next pair, which the "r" key rejects.
     page.click("#accept")
     _wait_path(page, f"/projects/demo/pairs/{3 - worst}")
     page.wait_for_selector("body[data-ready='1']")

@@ -224,6 +224,24 @@ def test_reviews_keep_history_and_the_latest_wins(store):
         store.reviews.add([ids[0]], "maybe", reviewer="ana")
 
 
+def test_a_decision_on_a_fit_that_is_no_longer_current_is_refused(store):
+    ids = _fill(store, 2)
+    first = _fake_fit(store, ids[0], 0.1)
+    store.reviews.add([ids[0]], "accept", reviewer="ana", fit_id=first)  # the fit the page showed
+    second = _fake_fit(store, ids[0], 0.2)  # re-labelled while another reviewer looked at the first
+    assert second != first
+    with pytest.raises(ConflictError, match=f"you judged fit #{first}, its current one is fit #{second}"):
+        store.reviews.add([ids[0]], "reject", reviewer="bo", fit_id=first)
+    assert [r["decision"] for r in store.reviews.select(ids[0])] == ["accept"]  # nothing recorded
+    assert store.pairs.get(ids[0])["status"] != "rejected"
+    row = store.reviews.add([ids[0]], "reject", reviewer="bo", fit_id=second)[0]
+    assert row["fit_id"] == second
+    with pytest.raises(ConflictError, match="its current one is no fit"):
+        store.reviews.add([ids[1]], "reject", reviewer="bo", fit_id=first)
+    with pytest.raises(InvalidArgument, match="one by one"):
+        store.reviews.add(ids, "reject", reviewer="bo", fit_id=second)
+
+
 def test_summary_counts_and_means(store):
     ids = _fill(store, 4, gt_every=1)
     _fake_fit(store, ids[0], 0.1, epe=0.2)

@@ -14,11 +14,14 @@ from .schema import DECISIONS
 class ReviewTable(Table):
     """``store.reviews``: the review decisions of a project."""
 
-    def add(self, pair_ids: Iterable[int], decision: str, *, reviewer: str, note: str = "") -> list[dict]:
+    def add(self, pair_ids: Iterable[int], decision: str, *, reviewer: str, note: str = "",
+            fit_id: int | None = None) -> list[dict]:
         """Record one decision for several pairs at once (all or none) and set their status.
 
         decision: ``accept`` or ``reject``. Accepting needs a current fit; a pair being labelled
-        cannot be reviewed. Returns the new review rows (as :meth:`select`).
+        cannot be reviewed. fit_id: the fit the reviewer judged (one pair only); when the pair's
+        current fit is another one (re-labelled since the page loaded), nothing is recorded and
+        :class:`ConflictError` says so. Returns the new review rows (as :meth:`select`).
         """
         if decision not in DECISIONS:
             raise InvalidArgument(f"decision must be accept or reject, not {decision!r}")
@@ -28,6 +31,8 @@ class ReviewTable(Table):
         ids = list(dict.fromkeys(int(i) for i in pair_ids))
         if not ids:
             raise InvalidArgument("give at least one pair id to review")
+        if fit_id is not None and len(ids) != 1:
+            raise InvalidArgument("a judged fit id names the fit of one pair; review the pairs one by one")
         now = utc_now()
         out = []
         with self.store.write() as db:
@@ -39,6 +44,11 @@ class ReviewTable(Table):
             for i in ids:
                 if rows[i]["status"] == "labelling":
                     raise ConflictError(f"pair {i} is being labelled right now; review it when the run has finished")
+                if fit_id is not None and rows[i]["fit_id"] != int(fit_id):
+                    now_fit = "no fit" if rows[i]["fit_id"] is None else f"fit #{rows[i]['fit_id']}"
+                    raise ConflictError(
+                        f"pair {i} changed since you looked at it: you judged fit #{int(fit_id)}, its current one is "
+                        f"{now_fit}; nothing was recorded, reload the pair to see what you decide on")
                 if decision == "accept" and rows[i]["fit_id"] is None:
                     raise ConflictError(f"pair {i} has no fit to accept (status {rows[i]['status']}); label it first")
             for i in ids:

@@ -26,9 +26,9 @@ def read_pair_reviews(store: StoreDep, pair_id: PairId) -> dict:
 @router.post("/pairs/{pair_id}/reviews", status_code=201)
 def create_review(store: StoreDep, pair_id: PairId, body: ReviewCreate) -> dict:
     """Accept or reject the pair, saved at once: ``{"review", "pair", "next"}`` where ``next`` is
-    the pair to review next (worst quality first) or None. 409 when accepting a pair without a fit
-    or one being labelled."""
-    review = store.reviews.add([pair_id], body.decision, reviewer=body.reviewer, note=body.note)[0]
+    the pair to review next (worst quality first) or None. 409 when accepting a pair without a fit,
+    one being labelled, or one whose current fit is not the ``fit_id`` the reviewer judged."""
+    review = store.reviews.add([pair_id], body.decision, reviewer=body.reviewer, note=body.note, fit_id=body.fit_id)[0]
     return {"review": review, "pair": store.pairs.get(pair_id), "next": store.pairs.next_to_review(after=pair_id)}
 
 

@@ -83,11 +83,17 @@ class ReviewCreate(BaseModel):
     decision: Literal["accept", "reject"]
     reviewer: str = Field(..., min_length=1, max_length=100, description="who decided")
     note: str = Field("", max_length=4000)
+    fit_id: int | None = Field(None, ge=1, description="the fit the reviewer judged; 409 when the pair's "
+                                                       "current fit is another one (re-labelled since)")
 
 
-class BulkReviewCreate(ReviewCreate):
+class BulkReviewCreate(BaseModel):
     """One decision for several pairs at once (all or none)."""
 
+    model_config = ConfigDict(extra="forbid")
+    decision: Literal["accept", "reject"]
+    reviewer: str = Field(..., min_length=1, max_length=100, description="who decided")
+    note: str = Field("", max_length=4000)
     pair_ids: list[int] = Field(..., min_length=1, max_length=100_000)
 
 
