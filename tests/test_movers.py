@@ -15,6 +15,7 @@ from sfl_core.labeller.movers import (
     _observed_shift,
     _plausible,
     _refit,
+    _slide,
     _Views,
 )
 from sfl_core.ops import NNIndex
@@ -215,3 +216,35 @@ def test_object_rows_hold_every_row_the_exact_pieces_join():
     assert set(want) <= set(got)  # pieces only grow
     assert set(got) <= set(range(1100))  # the far block stays apart
     assert 900 <= len(got) <= 1100
+
+
+def test_slide_puts_a_side_on_object_where_its_ends_fit():
+    from sfl_core.labeller.distance import plane_residual
+    from sfl_core.ops.planar_icp import apply_planar_motion
+
+    rng = np.random.default_rng(8)
+    cfg = MoversConfig()
+    # A car's side seen side-on (a face across y), 4 m long, moved 0.9 m along itself; the target
+    # samples it elsewhere along the face, as a spinning lidar does.
+    src = np.c_[rng.uniform(0.0, 4.0, 3000), np.full(3000, 5.0), rng.uniform(0.0, 1.5, 3000)]
+    tgt = np.c_[rng.uniform(0.9, 4.9, 3000), np.full(3000, 5.0), rng.uniform(0.0, 1.5, 3000)]
+    index, normals = NNIndex(tgt), np.tile([0.0, -1.0, 0.0], (3000, 1))
+    box = np.array([2.0, 5.0, 0.75, 4.0, 0.3, 1.5, 0.0])
+    centre = box[:3]
+    sub = src[:300]
+
+    def cost(m):
+        return float(plane_residual(apply_planar_motion(sub, centre, m), index, normals, mix=0.01,
+                                    tau=cfg.tau, slack=cfg.slack).mean())
+
+    start = np.array([0.0, 0.75, 0.0])  # inside the band the slack leaves flat
+    assert abs(cost(start) - cost(np.array([0.0, 0.9, 0.0]))) < 0.01
+    from sfl_core.labeller.movers import _end_rows
+
+    best, c = _slide(start, cost(start), cost, _end_rows(src, box, cfg), np.eye(4), centre, box, 2.5, index,
+                     normals, cfg)
+    assert abs(best[1] - 0.9) <= 0.05 and abs(best[2]) < 1e-9 and c <= cost(start) + cfg.slide_tolerance
+    # Never farther than slide_reach from where the registration put it.
+    far = np.array([0.0, -0.6, 0.0])
+    best, _ = _slide(far, cost(far), cost, _end_rows(src, box, cfg), np.eye(4), centre, box, 2.5, index, normals, cfg)
+    assert abs(best[1] - far[1]) <= cfg.slide_reach + 1e-9

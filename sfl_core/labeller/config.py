@@ -333,9 +333,12 @@ class MoversConfig:
     """... and form pieces of rows closer than this (m) to each other."""
     min_residual_rows: int = 3
     """A candidate needs at least this many sampled rows."""
-    residual: float = 0.04
+    residual: float = 0.015
     """A candidate's sampled rows lie at a median distance (m) of at least this from the target
-    under the ego motion (the seeds' threshold is 0.15: a pedestrian walks 0.08-0.18 m per scan)."""
+    under the ego motion (the seeds' threshold is 0.15: a pedestrian walks 0.08-0.18 m per scan,
+    and one crossing in front of the sensor slides along the face it shows, so that only its
+    edges move off the target; measured: 0.04 -> 0.015 finds such pedestrians, urban PED 0.524
+    -> 0.478, no new false rows on any pair; the verification decides)."""
     detect_slack: float = 0.05
     """Tangential slack (m) of that distance: small, as a pedestrian or cyclist seen side-on moves
     along its own surface (the optimiser's 0.2 hides such motion)."""
@@ -393,6 +396,20 @@ class MoversConfig:
     end_length: float = 6.0
     """The silhouette-ends rule of ``end_occluded`` holds for objects up to this long (m) along
     the direction (a car beside the sensor shows its side and roof, both along its motion)."""
+    slide_step: float = 0.05
+    """Step (m) of the point-to-point scan along a verified object's long side ..."""
+    slide_reach: float = 0.5
+    """... up to this far (m) either way from the registered motion (the band its slack leaves
+    open; farther, a fence's posts or a facade's windows repeat) ..."""
+    slide_slack: float = 0.0
+    """... scored with this tangential slack (m) on the object's rows within ``end_reach`` (m) of
+    either end ...;"""
+    end_reach: float = 0.6
+    """(see ``slide_slack``)"""
+    slide_tolerance: float = 0.002
+    """... whose best motion replaces the registration's when it costs at most this much (m)
+    more: along its own faces the scoring distance is flat within its slack, and the ends decide
+    (see :func:`~sfl_core.labeller.movers._slide`)."""
     max_hidden: float = 0.5
     """A motion is not kept when something in the target scan hides more than this share of the
     object's old place: an object that vanished behind another is not known to have moved, and
@@ -406,9 +423,10 @@ class MoversConfig:
     small_length: float = 1.2
     """An object whose footprint is shorter than this on both sides (m; a pedestrian, a stroller,
     a wheelchair, not the rear face of a car) ..."""
-    small_min_gain: float = 0.01
+    small_min_gain: float = 0.006
     """... needs a gain of only this (m: a pedestrian's 0.1 m step lowers the mean distance of
-    rows that mostly slide along their own surface by little) ..."""
+    rows that mostly slide along their own surface by little; one crossing 7 m ahead at 0.11 m
+    per scan gains 0.009) ..."""
     small_max_motion: float = 0.8
     """... moves at most this far (m per scan; 8 m/s allows a cyclist whose box holds only its
     rider): a longer motion found for one matches it to another object of the target."""

@@ -18,7 +18,9 @@ pass looks at every object-sized piece of the scene again:
 3. **Verify** (the survivors, at full resolution): the object's rows inside its rectangle, the
    target's rows around it with their own normals, the same registration from the screen's
    shift, from no motion, from the hint and from a coarse translation grid, with a yaw for
-   objects longer than ``yaw_length`` (at most ``max_yaw``); the same verdict, then the motion
+   objects longer than ``yaw_length`` (at most ``max_yaw``), then slid along the object's long
+   side to where its end rows fit point to point (the scoring slack leaves that position open
+   where the object's faces lie along it); the same verdict, then the motion
    keeps only its components along directions the object's surfaces observe (a car side slides
    along itself; a short object whose ends along a direction are its own silhouette in both
    scans, nothing nearer hiding them, shows that direction at its ends) and must still move the
@@ -380,6 +382,7 @@ def _register(pts, box, ego_T, index, normals, shift, hint, config, rng, ends=No
     ``shift`` (2,), ``hint`` (3,) or None and a coarse grid; None when the ego motion already
     explains the rows (mean distance under ``min_gain``). ends: optional :class:`_Views` of
     both scans (see :func:`_observed_shift`)."""
+    full = pts
     if len(pts) > config.sample_points:
         pts = pts[rng.choice(len(pts), config.sample_points, replace=False)]
     warped = apply_transform(ego_T, pts, dtype=np.float64)  # (P, 3) target frame
@@ -415,12 +418,53 @@ def _register(pts, box, ego_T, index, normals, shift, hint, config, rng, ends=No
         c = cost(m)
         if c < best_cost:
             best, best_cost = m, c
+    best, best_cost = _slide(best, best_cost, cost, _end_rows(full, box, config), ego_T, centre, box, reach,
+                             index, normals, config)
     moved = apply_planar_motion(warped, centre, best)
     free = None if ends is None else (lambda u: ends.ends_free(pts, moved, u, max_length=config.end_length))
     observed = _observed_shift(moved, index, normals, best[1:], config, free_ends=free)
     hidden = 0.0 if ends is None else ends.hidden_share(warped, float(np.hypot(best[1], best[2])))
     return _Fit(base=base, best=best, best_cost=best_cost, observed=observed, cost=cost,
                 min_gain=_min_gain(box, config), hidden=hidden)
+
+
+def _end_rows(pts: np.ndarray, box: np.ndarray, config: MoversConfig) -> np.ndarray:
+    """The rows of ``pts (P,3)`` within ``end_reach`` of either end of the object along its long
+    side (at most ``sample_points``, evenly spaced in row order), the rows that show a motion
+    along it."""
+    s = pts[:, :2] @ np.array([np.cos(box[6]), np.sin(box[6])])
+    near = pts[(s - s.min() < config.end_reach) | (s.max() - s < config.end_reach)]
+    if len(near) > config.sample_points:
+        near = near[np.linspace(0, len(near) - 1, config.sample_points).astype(np.int64)]
+    return near
+
+
+def _slide(best, best_cost, cost, ends, ego_T, centre, box, reach, index, normals, config):
+    """``(motion, cost)``: ``best`` slid along the object's long side to where its end rows
+    ``ends (E,3)`` (source frame, :func:`_end_rows`) fit the target point to point (no
+    tangential slack), when the full cost is at most ``slide_tolerance`` higher there.
+
+    Along a side its faces lie in, an object is registered by its ends only, and the scoring
+    distance's tangential slack leaves its position there flat over about twice the slack (a car
+    passing side-on lands anywhere in a 0.2 m band, or more when few sampled rows are ends); the
+    point-to-point distance of the end rows is sharp."""
+    u = np.array([np.cos(box[6]), np.sin(box[6])])
+    if len(ends) < config.min_points:
+        return best, best_cost
+    warped = apply_transform(ego_T, ends, dtype=np.float64)
+    n = int(round(config.slide_reach / config.slide_step))
+    tries = [np.array([best[0], *(best[1:] + t * u)]) for t in np.arange(-n, n + 1) * config.slide_step]
+    tries = [m for m in tries if np.hypot(m[1], m[2]) <= reach]
+    if not tries:
+        return best, best_cost
+
+    def sharp(m):
+        return float(plane_residual(apply_planar_motion(warped, centre, m), index, normals, mix=0.01,
+                                    tau=config.tau, slack=config.slide_slack).mean())
+
+    slid = tries[int(np.argmin([sharp(m) for m in tries]))]
+    c = cost(slid)
+    return (slid, min(c, best_cost)) if c <= best_cost + config.slide_tolerance else (best, best_cost)
 
 
 def _refit(pts, box, motion, ego_T, index, normals, config, rng, ends=None):
