@@ -33,6 +33,7 @@ from .preprocess import PREPROCESS_PRESETS as PREPROCESS_PRESETS
 from .preprocess import PreparedPair as PreparedPair
 from .preprocess import PreprocessConfig as PreprocessConfig
 from .preprocess import preprocess as preprocess
+from .quality import box_table as box_table
 from .quality import label_quality as label_quality
 from .synthetic import SCENE_PRESETS as SCENE_PRESETS
 from .synthetic import simulate_pair as simulate_pair
@@ -55,7 +56,7 @@ def __getattr__(name: str):
 
 
 __all__ = [
-    "AUGMENT_PRESETS", "AugmentConfig", "augment", "generate_labels", "label_quality",
+    "AUGMENT_PRESETS", "AugmentConfig", "augment", "box_table", "generate_labels", "label_quality",
     "LABELLER_PRESETS", "LabellerConfig", "MotionFit", "PREPROCESS_PRESETS", "PreparedPair",
     "PreprocessConfig", "SCENE_PRESETS", "Scan", "ScanFormatError", "ScanPair", "SequenceError",
     "camera_to_lidar", "consecutive_pairs", "estimate", "evaluation_mask", "lidar_to_camera",

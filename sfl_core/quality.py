@@ -139,3 +139,60 @@ def label_quality(
         box_points=counts, n_boxes=int(K), n_kept=int(fit.kept.sum()), cap_m=float(cap_m),
         outlier_m=float(outlier_m),
     )
+
+
+def box_table(
+    source_points: np.ndarray,
+    fit: MotionFit,
+    target_points: np.ndarray,
+    *,
+    ground: np.ndarray | None = None,
+    gt_flow: np.ndarray | None = None,
+    dt: float | None = None,
+    report: QualityReport | None = None,
+) -> list[dict]:
+    """One JSON-ready row per kept box, the worst first: what a reviewer judges a fit's boxes by.
+
+    source_points / target_points / ground: as :func:`label_quality` (``report``: its result,
+    computed here when None). gt_flow: optional (N,3) ground-truth flow, which adds each box's EPE
+    (mean end-point error over the rows it moves). dt: seconds between the scans, for speeds in
+    m/s (None: no m/s). Keys: ``box`` (index into ``fit.boxes``), ``centre`` (3,) and ``size``
+    (l, w, h) in m and ``yaw`` in rad (source frame), ``p_m``, ``speed_m_per_frame`` and
+    ``speed_m_s`` (the box centre's x-y motion relative to the ego motion), ``yaw_rate_deg_per_frame``
+    (its turn relative to the ego motion), ``n_points`` (rows it moves, scored rows only),
+    ``quality`` and ``outlier_share`` (as the pair's, on its rows), ``epe``. Order: EPE when there is
+    ground truth, else quality, highest first; boxes without a figure last.
+    """
+    report = report or label_quality(source_points, fit, target_points, ground=ground)
+    ego = np.asarray(fit.ego_T, dtype=np.float64)
+    epe = None
+    if gt_flow is not None:
+        gt = _points("gt_flow", gt_flow)
+        epe = np.linalg.norm(fit.flow.astype(np.float64) - gt.astype(np.float64), axis=1)
+    rows = []
+    for k in np.flatnonzero(fit.kept):
+        box = fit.boxes[k].astype(np.float64)
+        T = np.asarray(fit.box_T[k], dtype=np.float64)
+        c = np.append(box[:3], 1.0)
+        rel = (T @ c)[:3] - (ego @ c)[:3]
+        turn = T[:3, :3] @ ego[:3, :3].T
+        speed = float(np.hypot(rel[0], rel[1]))
+        mine = fit.point_box == k
+        e = None
+        if epe is not None:
+            ok = mine & np.isfinite(epe)
+            if ground is not None:
+                ok &= ~np.asarray(ground)
+            e = float(epe[ok].mean()) if ok.any() else None
+        q, o = float(report.box_quality[k]), float(report.box_outlier_share[k])
+        rows.append({
+            "box": int(k), "centre": box[:3].tolist(), "size": box[3:6].tolist(), "yaw": float(box[6]),
+            "p_m": float(fit.motion_prob[k]), "speed_m_per_frame": speed,
+            "speed_m_s": None if not dt else speed / float(dt),
+            "yaw_rate_deg_per_frame": float(np.degrees(np.arctan2(turn[1, 0], turn[0, 0]))),
+            "n_points": int(report.box_points[k]),
+            "quality": q if math.isfinite(q) else None, "outlier_share": o if math.isfinite(o) else None,
+            "epe": e,
+        })
+    key = "epe" if gt_flow is not None else "quality"
+    return sorted(rows, key=lambda r: (r[key] is None, -(r[key] or 0.0)))

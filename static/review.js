@@ -61,6 +61,26 @@ async function decide(decision) {
   } catch (e) { showError(e.message); }
 }
 
+async function loadBoxes(p) {
+  // The kept boxes of the fit on screen, the worst first (GET .../boxes).
+  const body = document.getElementById("boxes");
+  if (!p.fit_id || !p.fit || p.fit.state !== "ok") {
+    body.replaceChildren(el("tr", {}, el("td", { colspan: "8", class: "muted" }, "No fit yet.")));
+    document.getElementById("box-count").textContent = "";
+    return;
+  }
+  try {
+    const res = await api("GET", `${base}/pairs/${pairId}/boxes`);
+    document.getElementById("box-count").textContent = `(${res.boxes.length} kept, worst first)`;
+    body.replaceChildren(...res.boxes.map((b) => el("tr", { class: "box-row", "data-box": b.box, title: `centre ${b.centre.map((v) => v.toFixed(1)).join(", ")} m, size ${b.size.map((v) => v.toFixed(1)).join(" x ")} m` },
+      el("td", { class: "num" }, b.box), el("td", { class: "num" }, fmt(b.p_m, 2)),
+      el("td", { class: "num" }, fmt(b.speed_m_per_frame, 2)), el("td", { class: "num" }, fmt(b.speed_m_s, 1)),
+      el("td", { class: "num" }, fmt(b.yaw_rate_deg_per_frame, 1)), el("td", { class: "num" }, b.n_points),
+      el("td", { class: "num" }, fmt(b.quality)), el("td", { class: "num" }, fmt(b.epe)))));
+    if (!res.boxes.length) body.append(el("tr", {}, el("td", { colspan: "8", class: "muted" }, "The fit keeps no box: nothing moves.")));
+  } catch (e) { showError(e.message); }
+}
+
 function render(p) {
   pair = p;
   document.title = `sfl · ${p.name}`;
@@ -99,6 +119,7 @@ function render(p) {
   const r = p.review;
   document.getElementById("last-review").textContent = r
     ? `last decision: ${r.decision} by ${r.reviewer} at ${r.created_at.replace("T", " ").slice(0, 19)}${r.note ? " · " + r.note : ""}` : "not reviewed yet";
+  loadBoxes(p);
   document.getElementById("accept").disabled = !p.fit_id || p.status === "labelling";
   document.getElementById("reject").disabled = p.status === "labelling";
 }

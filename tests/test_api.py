@@ -242,6 +242,18 @@ def test_reviews_save_at_once_and_the_queue_is_worst_first(client, projects):
     assert client.get("/api/projects/demo/pairs/3").json()["status"] == "new"  # all or none
 
 
+def test_the_box_list_of_a_pair_worst_first(client):
+    pair = client.get("/api/projects/demo/pairs/1").json()
+    res = client.get("/api/projects/demo/pairs/1/boxes").json()
+    assert res["fit_id"] == pair["fit_id"] and res["has_gt"] is True and res["boxes"]
+    epe = [b["epe"] for b in res["boxes"]]
+    assert all(e is not None for e in epe) and epe == sorted(epe, reverse=True)
+    assert sum(b["n_points"] for b in res["boxes"]) <= pair["fit"]["n_dynamic"]
+    assert {"p_m", "speed_m_per_frame", "speed_m_s", "yaw_rate_deg_per_frame", "quality", "centre", "size"} <= set(res["boxes"][0])
+    assert "no fit yet" in _error(client.get("/api/projects/demo/pairs/3/boxes"), 409)
+    _error(client.get("/api/projects/demo/pairs/99/boxes"), 404)
+
+
 def test_a_decision_names_the_fit_it_judged(client):
     better = client.get("/api/projects/demo/pairs", params={"sort": "quality"}).json()["items"][0]["id"]
     # A decision names the fit it judged: a stale one is a 409 and records nothing.

@@ -121,6 +121,11 @@ def test_review_walkthrough(browser, server):
     # The quality panel shows the Argoverse 2 challenge metric of a pair with classes.
     scores = page.locator("#scores").inner_text()
     assert "mDyn (AV2)" in scores and "three-way FD / FS / BS" in scores, scores
+    # The box list: every kept box of the fit, the worst first.
+    page.wait_for_selector("#boxes tr.box-row")
+    boxes = page.evaluate("fetch(location.pathname.replace('/projects/', '/api/projects/') + '/boxes').then(r => r.json())")
+    assert page.locator("#boxes tr.box-row").count() == len(boxes["boxes"]) > 0
+    assert page.locator("#boxes tr.box-row").first.get_attribute("data-box") == str(boxes["boxes"][0]["box"])
     frame = page.frame_locator("#viewer")
     number = frame.locator("xpath=//label[normalize-space(.)='Ego translation noise (m)']"
                            "/ancestor::div[contains(@class,'mantine-Flex-root')][1]"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -123,3 +124,38 @@ def test_ground_truth_flow_explains_the_real_av2_target_better_than_zero_flow(sh
     assert rep_gt.n_points == int((~pair.ground1).sum())
     assert rep_gt.quality < 0.8 * rep_zero.quality
     assert rep_gt.quality < 0.15 and rep_gt.outlier_share < rep_zero.outlier_share
+
+
+def test_box_table_reports_each_kept_box_against_the_truth_worst_first():
+    from web_helpers import oracle_fit
+
+    from sfl_core.quality import box_table
+    from sfl_core.synthetic import simulate_pair
+
+    sim = simulate_pair("benchmark", seed=3)
+    pair = sim.pair
+    fit = oracle_fit(sim, 0.0)
+    # One box's flow made wrong by 0.5 m: it must come first, with that EPE.
+    moving = np.flatnonzero(fit.kept)
+    bad = int(moving[0])
+    flow = fit.flow.copy()
+    flow[fit.point_box == bad] += np.float32([0.5, 0.0, 0.0])
+    fit = dataclasses.replace(fit, flow=flow)
+    rows = box_table(pair.pc1, fit, pair.pc2, ground=pair.ground1, gt_flow=pair.flow, dt=0.1)
+    assert [r["box"] for r in rows] and sorted(r["box"] for r in rows) == sorted(moving.tolist())
+    assert rows[0]["box"] == bad and abs(rows[0]["epe"] - 0.5) < 1e-3
+    assert all(r["epe"] < 1e-4 for r in rows[1:] if r["epe"] is not None)
+    for r in rows:
+        k = r["box"]
+        # The box's rows move, beyond the ego motion, by about its centre's speed (small turns).
+        mine = (pair.instances == k) & np.isfinite(pair.flow).all(axis=1)
+        if mine.sum() >= 20:  # some objects are out of sight
+            rel = (pair.flow - pair.ego_flow)[mine].mean(axis=0)
+            assert abs(r["speed_m_per_frame"] - np.hypot(rel[0], rel[1])) < 0.05
+        assert abs(r["speed_m_s"] - 10.0 * r["speed_m_per_frame"]) < 1e-9
+        assert r["n_points"] == int(((fit.point_box == k) & ~pair.ground1 & np.isfinite(pair.pc1).all(1)).sum())
+        assert r["quality"] is None or 0.0 <= r["quality"] <= 1.0
+    # Without ground truth: ordered by quality, no EPE, no m/s without dt.
+    plain = box_table(pair.pc1, fit, pair.pc2, ground=pair.ground1)
+    q = [r["quality"] for r in plain if r["quality"] is not None]
+    assert q == sorted(q, reverse=True) and all(r["epe"] is None and r["speed_m_s"] is None for r in plain)

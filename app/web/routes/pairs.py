@@ -65,3 +65,20 @@ def view_pair(store: StoreDep, state: StateDep, pair_id: PairId) -> dict:
     viewer = state.need_viewer()
     drawn = viewer.show_pair(load_pair_scene(store, pair_id))
     return {**drawn, "viewer": viewer.info()}
+
+
+@router.get("/{pair_id}/boxes")
+def read_pair_boxes(store: StoreDep, pair_id: PairId) -> dict:
+    """The current fit's kept boxes, the worst first (:func:`sfl_core.quality.box_table`):
+    ``{"fit_id", "dt_s", "has_gt", "boxes": [{"box", "centre", "size", "yaw", "p_m",
+    "speed_m_per_frame", "speed_m_s", "yaw_rate_deg_per_frame", "n_points", "quality",
+    "outlier_share", "epe"}]}``; speeds in m/s need the pair's timestamps. 409 without a fit."""
+    from app.errors import ConflictError
+    from app.web.viewer import load_pair_scene
+    from sfl_core.quality import box_table
+
+    scene = load_pair_scene(store, pair_id)
+    if scene.fit is None:
+        raise ConflictError(f"pair {pair_id} has no fit yet; label it first")
+    boxes = box_table(scene.pc1, scene.fit, scene.pc2, ground=scene.ground1, gt_flow=scene.gt_flow, dt=scene.dt)
+    return {"fit_id": scene.fit_id, "dt_s": scene.dt, "has_gt": scene.gt_flow is not None, "boxes": boxes}

@@ -145,6 +145,7 @@ class PairScene:
     fit: the current :class:`~sfl_core.labeller.fit.MotionFit` or None.
     ground1: (N,) bool fitted ground of the source, or None.
     gt_flow: (N,3) float32 ground-truth flow (frame 1 -> frame 2 positions), or None.
+    dt: seconds between the two scans when the pair knows them, else None.
     """
 
     project: str
@@ -156,6 +157,7 @@ class PairScene:
     fit_id: int | None = None
     ground1: np.ndarray | None = None
     gt_flow: np.ndarray | None = None
+    dt: float | None = None
 
     @property
     def epe(self) -> np.ndarray | None:
@@ -186,7 +188,16 @@ def load_pair_scene(store, pair_id: int) -> PairScene:
         fit_id=row["fit_id"] if fit is not None else None,
         ground1=ground1 if ground1 is not None else pair.ground1,
         gt_flow=pair.flow if pair.has_gt else None,
+        dt=_interval(pair.timestamps),
     )
+
+
+def _interval(timestamps) -> float | None:
+    """Seconds from the first scan to the second, or None when unknown or not positive."""
+    if timestamps is None or len(timestamps) != 2:
+        return None
+    dt = float(timestamps[1]) - float(timestamps[0])
+    return dt if np.isfinite(dt) and dt > 0 else None
 
 
 def even_subsample(mask: np.ndarray, limit: int) -> np.ndarray:
