@@ -67,7 +67,7 @@ def test_every_api_route_has_a_docstring_and_is_in_the_openapi_schema(client):
 
     routes = [r for router in ROUTERS for r in router.routes] + list(client.app.routes)
     api_routes = [r for r in routes if getattr(r, "path", "").startswith("/api")]
-    assert len(api_routes) == 26
+    assert len(api_routes) == 27
     for route in api_routes:
         assert route.endpoint.__doc__, f"{route.path} has no docstring"
         for method in route.methods - {"HEAD"}:
@@ -213,9 +213,13 @@ def test_view_and_display(client):
     _error(client.put("/api/viewer/display", json={"point_size": 5}), 422)
     _error(client.put("/api/viewer/display", json={"layers": {"nope": True}}), 422)
     _error(client.put("/api/viewer/display", json={"colour_mode": "rainbow"}), 422)
+    for mode in ("motion", "residual"):
+        assert client.put("/api/viewer/display", json={"colour_mode": mode}).json()["colour_mode"] == mode
     unlabelled = client.post("/api/projects/demo/pairs/3/view").json()
     assert set(unlabelled["nodes"]) == {"/pair/source", "/pair/target"}
+    assert client.get("/api/viewer").json()["display"]["colour_mode"] == "layer"  # residual needs a fit
     assert "ground truth and a fit" in _error(client.put("/api/viewer/display", json={"colour_mode": "EPE"}), 422)
+    assert "labelled pair" in _error(client.put("/api/viewer/display", json={"colour_mode": "motion"}), 422)
 
 
 def test_reviews_save_at_once_and_the_queue_is_worst_first(client, projects):

@@ -12,6 +12,7 @@ from web_helpers import make_project, oracle_fit
 from app.web.viewer import (
     EPE_STOPS,
     LAYER_COLOURS,
+    MOTION_STOPS,
     PM_STOPS,
     PairScene,
     Viewer,
@@ -144,6 +145,20 @@ def test_display_controls_change_the_nodes(viewer, scene):
     colours = _node(viewer, "/pair/source").colors
     moving = scene.fit.dynamic[finite]
     assert (colours[moving] == LAYER_COLOURS["moving"]).all() and (colours[~moving] == LAYER_COLOURS["source"]).all()
+    # Motion colours: static rows grey, moving ones on the speed scale; residual colours: the
+    # warped rows' distance to the target, naive nearest neighbour as the oracle.
+    viewer.set_display(colour_mode="motion")
+    colours = _node(viewer, "/pair/source").colors
+    speed = scene.motion_speed[finite]
+    assert (colours[speed < 0.05] == LAYER_COLOURS["unscored"]).all()
+    assert np.array_equal(colours[speed >= 0.05], colour_scale(speed[speed >= 0.05], MOTION_STOPS))
+    assert (speed >= 0.05).sum() > 50 and "motion beyond the ego motion" in viewer.legend.content
+    viewer.set_display(colour_mode="residual")
+    warped = (scene.pc1 + scene.fit.flow)[finite][::97].astype(np.float64)
+    tgt = scene.pc2[np.isfinite(scene.pc2).all(axis=1)].astype(np.float64)
+    naive = np.minimum(np.sqrt(((warped[:, None, :] - tgt[None, :, :]) ** 2).sum(-1)).min(1), 1.0)
+    np.testing.assert_allclose(scene.residual[finite][::97], naive, atol=1e-5)
+    assert np.array_equal(_node(viewer, "/pair/source").colors, colour_scale(scene.residual[finite], EPE_STOPS))
     with pytest.raises(ValueError, match="unknown layer"):
         viewer.set_display(layers={"mesh": True})
     # A new pair keeps the display settings.

@@ -196,5 +196,5 @@ class DisplayUpdate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     point_size: float | None = Field(None, ge=0.01, le=0.5, description="metres")
-    colour_mode: Literal["layer", "EPE", "dynamic"] | None = None
+    colour_mode: Literal["layer", "EPE", "dynamic", "motion", "residual"] | None = None
     layers: dict[Literal["source", "target", "warped", "boxes", "flow", "preview"], bool] | None = None

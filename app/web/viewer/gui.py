@@ -42,7 +42,9 @@ from .live import Debouncer, LiveSession
 from .scene import (
     EPE_STOPS,
     LAYER_COLOURS,
+    MOTION_STOPS,
     PM_STOPS,
+    STATIC_SPEED,
     PairScene,
     box_segments,
     colour_scale,
@@ -71,7 +73,9 @@ SLIDERS: dict[str, dict[str, Any]] = {
 The ranges are the ones :class:`sfl_core.augment.AugmentConfig` accepts."""
 
 LAYERS: tuple[str, ...] = ("source", "target", "warped", "boxes", "flow", "preview")
-COLOUR_MODES: tuple[str, ...] = ("layer", "EPE", "dynamic")
+COLOUR_MODES: tuple[str, ...] = ("layer", "EPE", "dynamic", "motion", "residual")
+"""Source colourings: the layer colour, per-point EPE (ground truth), the fit's moving rows, each
+row's motion beyond the ego motion (static grey), and each warped row's distance to the target."""
 PREVIEW_DEBOUNCE_S = 0.03
 """Quiet time after the last slider message before the preview is recomputed."""
 
@@ -184,7 +188,7 @@ class Viewer:
         if key == "threshold":
             with self._lock:
                 self._draw_boxes()
-                self.legend.content = legend_html(self.sliders["threshold"].value, self._scene_has_epe())
+                self.legend.content = legend_html(self.sliders["threshold"].value, self._scene_has_epe(), self.colour_mode.value)
         self._debouncer.trigger()
 
     def _reoptimise_clicked(self) -> None:
@@ -279,6 +283,13 @@ class Viewer:
         mode = self.colour_mode.value
         if mode == "EPE" and self._scene_has_epe():
             return colour_scale(s.epe[rows], EPE_STOPS)
+        if mode == "motion" and s.fit is not None:
+            speed = s.motion_speed[rows]
+            colours = colour_scale(speed, MOTION_STOPS)
+            colours[~(speed >= STATIC_SPEED)] = LAYER_COLOURS["unscored"]
+            return colours
+        if mode == "residual" and s.fit is not None:
+            return colour_scale(s.residual[rows], EPE_STOPS)
         colours = np.tile(np.array(LAYER_COLOURS["source"], np.uint8), (len(rows), 1))
         if mode == "dynamic" and s.fit is not None:
             colours[s.fit.dynamic[rows]] = LAYER_COLOURS["moving"]
@@ -338,11 +349,13 @@ class Viewer:
                     self._preview_rows = sample_indices(region, self.preview_points, seed=0)
             with self.server.atomic():
                 self._draw_all()
-            self.legend.content = legend_html(self.sliders["threshold"].value, self._scene_has_epe())
-            if self.colour_mode.value == "EPE" and not self._scene_has_epe():
+            self.legend.content = legend_html(self.sliders["threshold"].value, self._scene_has_epe(), self.colour_mode.value)
+            mode = self.colour_mode.value
+            if (mode == "EPE" and not self._scene_has_epe()) or (mode in ("motion", "residual") and scene.fit is None):
                 self._quiet = True
                 self.colour_mode.value = "layer"
                 self._quiet = False
+                self.legend.content = legend_html(self.sliders["threshold"].value, self._scene_has_epe(), "layer")
             fit_text = "no fit yet" if scene.fit is None else (
                 f"fit {scene.fit_id}: {len(scene.fit.boxes)} boxes, {scene.fit.n_kept} kept, "
                 f"{int(scene.fit.dynamic.sum())} moving rows")
@@ -386,6 +399,8 @@ class Viewer:
             handle = self._handles.get("/pair/source")
             if handle is not None and self._scene is not None and not self._quiet:
                 handle.colors = self._source_colours(self._rows1)
+            self.legend.content = legend_html(self.sliders["threshold"].value, self._scene_has_epe(),
+                                              self.colour_mode.value)
 
     def set_display(self, *, point_size: float | None = None, colour_mode: str | None = None,
                     layers: dict[str, bool] | None = None) -> dict:
@@ -397,6 +412,8 @@ class Viewer:
             raise ValueError(f"unknown layer {unknown[0]!r}; layers are {', '.join(LAYERS)}")
         if colour_mode == "EPE" and not self._scene_has_epe():
             raise ValueError("EPE colours need a pair with ground truth and a fit on screen")
+        if colour_mode in ("motion", "residual") and (self._scene is None or self._scene.fit is None):
+            raise ValueError(f"{colour_mode} colours need a labelled pair on screen")
         if point_size is not None:
             self.point_size.value = float(point_size)
         if colour_mode is not None:
@@ -433,7 +450,7 @@ class Viewer:
             if values:
                 self.set_sliders(values)
                 self._draw_boxes()
-                self.legend.content = legend_html(self.sliders["threshold"].value, self._scene_has_epe())
+                self.legend.content = legend_html(self.sliders["threshold"].value, self._scene_has_epe(), self.colour_mode.value)
             if self._preview_rows is None:
                 raise ValueError("the pair has no scored source row to preview")
             return self._render_preview(config)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import html
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -32,7 +33,17 @@ PM_STOPS = np.array([
 EPE_STOPS = np.array([
     [0.00, 26, 152, 80], [0.05, 166, 217, 106], [0.10, 254, 224, 139], [0.30, 244, 109, 67], [0.50, 165, 0, 38],
 ])
-"""Colour scale of the per-point end-point error, metres: green under 5 cm to dark red at 0.5 m and above."""
+"""Colour scale of the per-point end-point error, metres: green under 5 cm to dark red at 0.5 m and above
+(also of the per-point residual to the target, the same distances without ground truth)."""
+MOTION_STOPS = np.array([
+    [0.05, 69, 117, 180], [0.20, 116, 173, 209], [0.50, 254, 224, 144], [1.00, 244, 109, 67], [2.00, 165, 0, 38],
+])
+"""Colour scale of a row's motion beyond the ego motion, metres per frame: blue at 5 cm (the
+Argoverse 2 threshold of dynamic) to dark red at 2 m and above; slower rows are grey."""
+STATIC_SPEED = 0.05
+"""Rows moving less than this (m per frame, beyond the ego motion) are static in the motion colours."""
+RESIDUAL_CAP = 1.0
+"""The per-point residual is the nearest-neighbour distance (m) of the warped row to the target, capped here."""
 
 _EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]])
 _BRACKET = 0.25
@@ -100,8 +111,9 @@ def flow_segments(pc1: np.ndarray, flow: np.ndarray, moving: np.ndarray | None, 
     return points, np.repeat(cols[:, None, :], 2, axis=1)
 
 
-def legend_html(threshold: float, has_epe: bool) -> str:
-    """The colour legend: layer swatches, the P_M scale with the J mark, and the EPE scale."""
+def legend_html(threshold: float, has_epe: bool, mode: str = "layer") -> str:
+    """The colour legend: layer swatches, the P_M scale with the J mark, the EPE scale, and the
+    scale of the source colouring ``mode`` when it is ``motion`` or ``residual``."""
 
     def gradient(stops: np.ndarray, top: float) -> str:
         parts = [f"rgb({int(r)},{int(g)},{int(b)}) {100 * v / top:.0f}%" for v, r, g, b in stops]
@@ -127,6 +139,20 @@ def legend_html(threshold: float, has_epe: bool) -> str:
     if has_epe:
         out += [
             "<div>source colours = EPE (m), when ground truth exists</div>",
+            f'<div style="{bar};background:{gradient(EPE_STOPS, 0.5)}"></div>',
+            '<div style="display:flex;justify-content:space-between"><span>0</span><span>0.05</span>'
+            "<span>0.25</span><span>&ge; 0.5</span></div>",
+        ]
+    if mode == "motion":
+        out += [
+            "<div>source colours = motion beyond the ego motion (m/frame); grey = static (&lt; 0.05)</div>",
+            f'<div style="{bar};background:{gradient(MOTION_STOPS, 2.0)}"></div>',
+            '<div style="display:flex;justify-content:space-between"><span>0.05</span><span>0.5</span>'
+            "<span>1</span><span>&ge; 2</span></div>",
+        ]
+    elif mode == "residual":
+        out += [
+            "<div>source colours = distance of the warped row to the target (m): where the fit does not explain the scan</div>",
             f'<div style="{bar};background:{gradient(EPE_STOPS, 0.5)}"></div>',
             '<div style="display:flex;justify-content:space-between"><span>0</span><span>0.05</span>'
             "<span>0.25</span><span>&ge; 0.5</span></div>",
@@ -158,6 +184,34 @@ class PairScene:
     ground1: np.ndarray | None = None
     gt_flow: np.ndarray | None = None
     dt: float | None = None
+
+    @cached_property
+    def motion_speed(self) -> np.ndarray | None:
+        """(N,) float32 each row's motion beyond the fit's ego motion (m per frame; NaN where not
+        finite), or None without a fit."""
+        if self.fit is None:
+            return None
+        p = self.pc1.astype(np.float64)
+        ego = p @ np.asarray(self.fit.ego_T, dtype=np.float64)[:3, :3].T + np.asarray(self.fit.ego_T)[:3, 3] - p
+        return np.linalg.norm(self.fit.flow - ego, axis=1).astype(np.float32)
+
+    @cached_property
+    def residual(self) -> np.ndarray | None:
+        """(N,) float32 each warped row's distance (m, capped at :data:`RESIDUAL_CAP`) to the
+        nearest target row: where the fit does not explain the scan (NaN where not finite), or
+        None without a fit."""
+        if self.fit is None:
+            return None
+        from scipy.spatial import cKDTree
+
+        warped = self.pc1.astype(np.float64) + self.fit.flow.astype(np.float64)
+        ok = np.isfinite(warped).all(axis=1)
+        tgt = self.pc2[np.isfinite(self.pc2).all(axis=1)].astype(np.float64)
+        out = np.full(len(warped), np.nan, np.float32)
+        if len(tgt) and ok.any():
+            d, _ = cKDTree(tgt).query(warped[ok], distance_upper_bound=RESIDUAL_CAP)
+            out[ok] = np.minimum(d, RESIDUAL_CAP)
+        return out
 
     @property
     def epe(self) -> np.ndarray | None:
