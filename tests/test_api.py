@@ -209,7 +209,9 @@ def test_view_and_display(client):
     shown = client.put("/api/viewer/display", json={"point_size": 0.2, "colour_mode": "EPE",
                                                     "layers": {"flow": False}}).json()
     assert shown["point_size"] == 0.2 and shown["colour_mode"] == "EPE" and shown["layers"]["flow"] is False
-    assert shown["layers"]["source"] is True
+    assert shown["layers"]["source"] is False and shown["layers"]["warped"] is True  # the readable default
+    assert shown["static_boxes"] is False
+    assert client.put("/api/viewer/display", json={"static_boxes": True}).json()["static_boxes"] is True
     _error(client.put("/api/viewer/display", json={"point_size": 5}), 422)
     _error(client.put("/api/viewer/display", json={"layers": {"nope": True}}), 422)
     _error(client.put("/api/viewer/display", json={"colour_mode": "rainbow"}), 422)

@@ -126,6 +126,11 @@ def test_review_walkthrough(browser, server):
     boxes = page.evaluate("fetch(location.pathname.replace('/projects/', '/api/projects/') + '/boxes').then(r => r.json())")
     assert page.locator("#boxes tr.box-row").count() == len(boxes["boxes"]) > 0
     assert page.locator("#boxes tr.box-row").first.get_attribute("data-box") == str(boxes["boxes"][0]["box"])
+    # The readable default leaves the source and the preview off; switch them on to see every layer.
+    shown = page.evaluate("fetch('/api/viewer').then(r => r.json())")["display"]
+    assert shown["layers"]["source"] is False and shown["layers"]["preview"] is False and shown["layers"]["warped"]
+    page.evaluate("fetch('/api/viewer/display', {method: 'PUT', headers: {'content-type': 'application/json'},"
+                  " body: JSON.stringify({layers: {source: true, preview: true}})})")
     frame = page.frame_locator("#viewer")
     number = frame.locator("xpath=//label[normalize-space(.)='Ego translation noise (m)']"
                            "/ancestor::div[contains(@class,'mantine-Flex-root')][1]"

@@ -86,7 +86,7 @@ def test_box_segments_wireframe_and_brackets():
     assert empty.shape == (0, 2, 3)
 
 
-def test_flow_segments_moving_rows_first_within_budget():
+def test_flow_segments_moving_rows_only_within_budget():
     rng = np.random.default_rng(0)
     pc1 = rng.normal(size=(1000, 3)).astype(np.float32)
     flow = np.zeros_like(pc1)
@@ -95,7 +95,7 @@ def test_flow_segments_moving_rows_first_within_budget():
     moving[:100] = True
     pc1[5] = np.nan
     pts, cols = flow_segments(pc1, flow, moving, budget=120)
-    assert len(pts) == 99 + 21 and np.isfinite(pts).all()  # 99 finite moving rows, then a few others
+    assert len(pts) == 99 and np.isfinite(pts).all()  # the 99 finite moving rows, no static one
     assert np.allclose(pts[:99, 1] - pts[:99, 0], (1.0, 0.0, 0.0)) and (cols[:99] == LAYER_COLOURS["flow_moving"]).all()
     few, _ = flow_segments(pc1, flow, moving, budget=30)
     assert len(few) == 30 and np.allclose(few[:, 1, 0] - few[:, 0, 0], 1.0)
@@ -117,7 +117,7 @@ def test_port_zero_is_read_back_and_nodes_follow_the_pair(viewer, scene, sim):
     assert np.allclose(warped.points, want)
     boxes = _node(viewer, "/pair/boxes")
     dyn = scene.fit.motion_prob >= 0.8
-    assert boxes.points.shape == (13 * dyn.sum() + 24 * (~dyn).sum(), 2, 3)  # every box in one node
+    assert boxes.points.shape == (13 * dyn.sum(), 2, 3)  # every dynamic box in one node (static ones hidden)
 
     # A pair without a fit: its layers replace the old ones, which are gone from the scene.
     bare = PairScene(project="demo", pair_id=2, name="bare", pc1=scene.pc2, pc2=scene.pc1)
@@ -133,7 +133,11 @@ def test_port_zero_is_read_back_and_nodes_follow_the_pair(viewer, scene, sim):
 
 def test_display_controls_change_the_nodes(viewer, scene):
     viewer.show_pair(scene)
-    viewer.set_display(point_size=0.25, layers={"flow": False, "target": False})
+    # A readable default: the target, the warped source, the moving boxes and their flow.
+    assert viewer.display()["layers"] == {"source": False, "target": True, "warped": True, "boxes": True,
+                                          "flow": True, "preview": False}
+    assert _node(viewer, "/pair/source").visible is False and _node(viewer, "/pair/preview").visible is False
+    viewer.set_display(point_size=0.25, layers={"flow": False, "target": False, "source": True})
     assert _node(viewer, "/pair/source").point_size == pytest.approx(0.25)
     assert _node(viewer, "/pair/preview").point_size == pytest.approx(0.25)
     assert _node(viewer, "/pair/flow").visible is False and _node(viewer, "/pair/target").visible is False
@@ -169,6 +173,10 @@ def test_display_controls_change_the_nodes(viewer, scene):
 def test_threshold_slider_switches_boxes_between_dynamic_and_static(viewer, scene):
     viewer.show_pair(scene)
     K = len(scene.fit.boxes)
+    dynamic = int((scene.fit.motion_prob >= 0.8).sum())
+    assert 0 < dynamic < K  # static boxes hidden by default
+    assert _node(viewer, "/pair/boxes").points.shape[0] == 13 * dynamic
+    viewer.set_display(static_boxes=True)
     viewer.sliders["threshold"].value = 1.0  # as the browser would: the GUI callback runs
     assert _node(viewer, "/pair/boxes").points.shape[0] == 24 * K
     viewer.sliders["threshold"].value = 0.0

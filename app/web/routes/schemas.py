@@ -198,3 +198,4 @@ class DisplayUpdate(BaseModel):
     point_size: float | None = Field(None, ge=0.01, le=0.5, description="metres")
     colour_mode: Literal["layer", "EPE", "dynamic", "motion", "residual"] | None = None
     layers: dict[Literal["source", "target", "warped", "boxes", "flow", "preview"], bool] | None = None
+    static_boxes: bool | None = Field(None, description="also draw the boxes below the threshold J")

@@ -22,6 +22,7 @@ def read_viewer(state: StateDep) -> dict:
 
 @router.put("/display")
 def update_display(state: StateDep, body: DisplayUpdate) -> dict:
-    """Change point size, source colouring (layer / EPE / dynamic) or layer visibility."""
+    """Change point size, source colouring (layer / EPE / dynamic / motion / residual), layer
+    visibility or whether static boxes are drawn."""
     return state.need_viewer().set_display(point_size=body.point_size, colour_mode=body.colour_mode,
-                                           layers=body.layers)
+                                           layers=body.layers, static_boxes=body.static_boxes)

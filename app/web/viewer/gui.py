@@ -6,10 +6,10 @@ Scene nodes, one per layer, named as paths (all under ``/pair``, removed togethe
 ``/pair/target``   target scan, sensor frame 2
 ``/pair/warped``   source moved by the fit's flow, frame 2 (while an optimisation streams: its
                    sample moved by the current ego motion)
-``/pair/boxes``    every box in ONE line-segment node, frame 1, coloured by motion probability P_M;
+``/pair/boxes``    the boxes in ONE line-segment node, frame 1, coloured by motion probability P_M;
                    dynamic boxes (P_M >= J) as full wireframes with a heading tick, static ones as
-                   corner brackets
-``/pair/flow``     flow vectors (subsampled, moving rows first), from frame-1 points to their
+                   corner brackets when "Static boxes" is ticked
+``/pair/flow``     flow vectors of the moving rows (subsampled), from frame-1 points to their
                    frame-2 positions
 ``/pair/preview``  the augmented label's synthetic target PC*_T (frame 2) for the slider values;
                    rows of dynamic boxes in red, the rest in purple
@@ -73,6 +73,10 @@ SLIDERS: dict[str, dict[str, Any]] = {
 The ranges are the ones :class:`sfl_core.augment.AugmentConfig` accepts."""
 
 LAYERS: tuple[str, ...] = ("source", "target", "warped", "boxes", "flow", "preview")
+DEFAULT_LAYERS: dict[str, bool] = {"source": False, "target": True, "warped": True, "boxes": True, "flow": True,
+                                   "preview": False}
+"""What a reviewer sees first: the target, the source as the fit warps it, the moving boxes and
+their rows' flow; the source and the augmentation preview are a tick away."""
 COLOUR_MODES: tuple[str, ...] = ("layer", "EPE", "dynamic", "motion", "residual")
 """Source colourings: the layer colour, per-point EPE (ground truth), the fit's moving rows, each
 row's motion beyond the ego motion (static grey), and each warped row's distance to the target."""
@@ -147,7 +151,10 @@ class Viewer:
         gui.main_panel.dock_right()
         self.pair_md = gui.add_markdown("No pair open: pick one on the project page.")
         with gui.add_folder("Layers"):
-            self.layer_boxes = {name: gui.add_checkbox(name.capitalize(), initial_value=True) for name in LAYERS}
+            self.layer_boxes = {name: gui.add_checkbox(name.capitalize(), initial_value=DEFAULT_LAYERS[name])
+                                for name in LAYERS}
+            self.static_boxes = gui.add_checkbox("Static boxes", initial_value=False,
+                                                 hint="Also draw the boxes below the threshold J (corner brackets).")
             self.point_size = gui.add_slider("Point size (m)", min=0.01, max=0.5, step=0.01, initial_value=0.08)
             self.colour_mode = gui.add_dropdown("Source colours", COLOUR_MODES, initial_value="layer")
             self.legend = gui.add_html(legend_html(SLIDERS["threshold"]["initial"], False))
@@ -171,6 +178,7 @@ class Viewer:
         for name, box in self.layer_boxes.items():
             box.on_update(lambda event, name=name: self._set_layer_visible(name, bool(event.target.value)))
         self.point_size.on_update(lambda event: self._set_point_size(float(event.target.value)))
+        self.static_boxes.on_update(lambda event: self._redraw_boxes())
         self.colour_mode.on_update(lambda event: self._recolour_source())
         for key, slider in self.sliders.items():
             slider.on_update(lambda event, key=key: self._slider_changed(key))
@@ -226,8 +234,9 @@ class Viewer:
         return out
 
     def display(self) -> dict:
-        """``{"point_size", "colour_mode", "layers": {name: visible}}``."""
+        """``{"point_size", "colour_mode", "static_boxes", "layers": {name: visible}}``."""
         return {"point_size": float(self.point_size.value), "colour_mode": self.colour_mode.value,
+                "static_boxes": bool(self.static_boxes.value),
                 "layers": {k: bool(b.value) for k, b in self.layer_boxes.items()}}
 
     def info(self) -> dict:
@@ -307,6 +316,11 @@ class Viewer:
             return
         prob = np.asarray(prob, dtype=np.float64)
         dynamic = prob >= float(self.sliders["threshold"].value)
+        if not self.static_boxes.value:
+            boxes, prob, dynamic = boxes[dynamic], prob[dynamic], dynamic[dynamic]
+            if len(boxes) == 0:
+                self._remove("boxes")
+                return
         points, colours = box_segments(boxes, dynamic, colour_scale(prob, PM_STOPS))
         self._handles["/pair/boxes"] = self.server.scene.add_line_segments(
             "/pair/boxes", points, colours, thickness=2.0, thickness_units="screen", visible=self._visible("boxes"))
@@ -381,6 +395,11 @@ class Viewer:
             self.pair_md.content = "No pair open: pick one on the project page."
             self.last_preview = None
 
+    def _redraw_boxes(self) -> None:
+        with self._lock:
+            if self._scene is not None and not self._quiet:
+                self._draw_boxes()
+
     def _set_layer_visible(self, layer: str, visible: bool) -> None:
         with self._lock:
             handle = self._handles.get(f"/pair/{layer}")
@@ -403,7 +422,7 @@ class Viewer:
                                               self.colour_mode.value)
 
     def set_display(self, *, point_size: float | None = None, colour_mode: str | None = None,
-                    layers: dict[str, bool] | None = None) -> dict:
+                    layers: dict[str, bool] | None = None, static_boxes: bool | None = None) -> dict:
         """Change the display (the GUI controls follow); returns :meth:`display`."""
         if colour_mode is not None and colour_mode not in COLOUR_MODES:
             raise ValueError(f"colour_mode must be one of {', '.join(COLOUR_MODES)}, got {colour_mode!r}")
@@ -420,6 +439,8 @@ class Viewer:
             self.colour_mode.value = colour_mode
         for name, visible in (layers or {}).items():
             self.layer_boxes[name].value = bool(visible)
+        if static_boxes is not None:
+            self.static_boxes.value = bool(static_boxes)
         return self.display()
 
     # Augmentation preview.

@@ -90,24 +90,18 @@ def box_segments(boxes: np.ndarray, dynamic: np.ndarray, colours: np.ndarray) ->
 
 def flow_segments(pc1: np.ndarray, flow: np.ndarray, moving: np.ndarray | None, budget: int,
                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Flow vectors of at most ``budget`` rows: ``pc1 (N,3)`` -> ``pc1 + flow``; moving rows
-    (``moving (N,) bool``) first, then up to a quarter of the budget of the other rows, drawn
-    evenly at random (seeded). Returns ``points (S,2,3) float32`` and ``colors (S,2,3) uint8``."""
+    """Flow vectors of the moving rows (``moving (N,) bool``), at most ``budget`` of them drawn
+    evenly at random (seeded): ``pc1 (N,3)`` -> ``pc1 + flow``. The other rows move with the ego
+    motion, which the warped layer shows; their arrows would hide the movers. Returns ``points
+    (S,2,3) float32`` and ``colors (S,2,3) uint8``."""
     ok = np.isfinite(pc1).all(axis=1) & np.isfinite(flow).all(axis=1)
     mov = ok & (moving if moving is not None else np.zeros(len(pc1), bool))
-    rng = np.random.default_rng(seed)
-    rows_m = np.flatnonzero(mov)
-    if len(rows_m) > budget:
-        rows_m = np.sort(rng.choice(rows_m, budget, replace=False))
-    rest = np.flatnonzero(ok & ~mov)
-    n_rest = min(len(rest), max(0, min(budget - len(rows_m), budget // 4)))
-    rows_s = np.sort(rng.choice(rest, n_rest, replace=False)) if n_rest else np.zeros(0, np.int64)
-    rows = np.concatenate([rows_m, rows_s])
+    rows = np.flatnonzero(mov)
+    if len(rows) > budget:
+        rows = np.sort(np.random.default_rng(seed).choice(rows, budget, replace=False))
     start = pc1[rows].astype(np.float32)
     points = np.stack([start, start + flow[rows].astype(np.float32)], axis=1)
-    cols = np.empty((len(rows), 3), np.uint8)
-    cols[: len(rows_m)] = LAYER_COLOURS["flow_moving"]
-    cols[len(rows_m):] = LAYER_COLOURS["flow"]
+    cols = np.tile(np.array(LAYER_COLOURS["flow_moving"], np.uint8), (len(rows), 1))
     return points, np.repeat(cols[:, None, :], 2, axis=1)
 
 
