@@ -72,13 +72,19 @@ async function loadBoxes(p) {
   try {
     const res = await api("GET", `${base}/pairs/${pairId}/boxes`);
     document.getElementById("box-count").textContent = `(${res.boxes.length} kept, worst first)`;
-    body.replaceChildren(...res.boxes.map((b) => el("tr", { class: "box-row", "data-box": b.box, title: `centre ${b.centre.map((v) => v.toFixed(1)).join(", ")} m, size ${b.size.map((v) => v.toFixed(1)).join(" x ")} m` },
+    body.replaceChildren(...res.boxes.map((b) => el("tr", { class: "box-row", "data-box": b.box, onclick: () => focusBox(b.box), title: `centre ${b.centre.map((v) => v.toFixed(1)).join(", ")} m, size ${b.size.map((v) => v.toFixed(1)).join(" x ")} m` },
       el("td", { class: "num" }, b.box), el("td", { class: "num" }, fmt(b.p_m, 2)),
       el("td", { class: "num" }, fmt(b.speed_m_per_frame, 2)), el("td", { class: "num" }, fmt(b.speed_m_s, 1)),
       el("td", { class: "num" }, fmt(b.yaw_rate_deg_per_frame, 1)), el("td", { class: "num" }, b.n_points),
       el("td", { class: "num" }, fmt(b.quality)), el("td", { class: "num" }, fmt(b.epe)))));
     if (!res.boxes.length) body.append(el("tr", {}, el("td", { colspan: "8", class: "muted" }, "The fit keeps no box: nothing moves.")));
   } catch (e) { showError(e.message); }
+}
+
+async function focusBox(box) {
+  // Select the row and point the 3D view's camera at the box.
+  for (const row of document.querySelectorAll("#boxes tr.box-row")) row.classList.toggle("selected", row.dataset.box === String(box));
+  try { await api("POST", "/api/viewer/focus", { box }); } catch (e) { showError(e.message); }
 }
 
 function render(p) {

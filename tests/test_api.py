@@ -67,7 +67,7 @@ def test_every_api_route_has_a_docstring_and_is_in_the_openapi_schema(client):
 
     routes = [r for router in ROUTERS for r in router.routes] + list(client.app.routes)
     api_routes = [r for r in routes if getattr(r, "path", "").startswith("/api")]
-    assert len(api_routes) == 27
+    assert len(api_routes) == 28
     for route in api_routes:
         assert route.endpoint.__doc__, f"{route.path} has no docstring"
         for method in route.methods - {"HEAD"}:
@@ -257,6 +257,15 @@ def test_the_box_list_of_a_pair_worst_first(client):
     assert sum(b["n_points"] for b in res["boxes"]) <= pair["fit"]["n_dynamic"]
     assert {"p_m", "speed_m_per_frame", "speed_m_s", "yaw_rate_deg_per_frame", "quality", "centre", "size"} <= set(res["boxes"][0])
     assert "no fit yet" in _error(client.get("/api/projects/demo/pairs/3/boxes"), 409)
+    # Focus a box: the cameras look at its centre from above and behind it.
+    client.post("/api/projects/demo/pairs/1/view")
+    first = res["boxes"][0]
+    focus = client.post("/api/viewer/focus", json={"box": first["box"]}).json()
+    assert focus["look_at"] == pytest.approx(first["centre"]) and focus["position"][2] > first["centre"][2]
+    assert client.get("/api/viewer").json()["focus"]["box"] == first["box"]
+    assert "is not a box" in _error(client.post("/api/viewer/focus", json={"box": 999}), 422)
+    client.post("/api/projects/demo/pairs/3/view")
+    assert "labelled pair" in _error(client.post("/api/viewer/focus", json={"box": 0}), 422)
     _error(client.get("/api/projects/demo/pairs/99/boxes"), 404)
 
 

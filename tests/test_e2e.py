@@ -126,6 +126,15 @@ def test_review_walkthrough(browser, server):
     boxes = page.evaluate("fetch(location.pathname.replace('/projects/', '/api/projects/') + '/boxes').then(r => r.json())")
     assert page.locator("#boxes tr.box-row").count() == len(boxes["boxes"]) > 0
     assert page.locator("#boxes tr.box-row").first.get_attribute("data-box") == str(boxes["boxes"][0]["box"])
+    # Clicking a box in the list points the 3D view's camera at it.
+    page.locator("#boxes tr.box-row").first.click()
+    page.wait_for_selector("#boxes tr.box-row.selected")
+    deadline = time.monotonic() + 10
+    while (page.evaluate("fetch('/api/viewer').then(r => r.json())")["focus"] or {}).get("box") != boxes["boxes"][0]["box"]:
+        assert time.monotonic() < deadline, "the box was not focused"
+        time.sleep(0.1)
+    focus = page.evaluate("fetch('/api/viewer').then(r => r.json())")["focus"]
+    assert focus["views"] >= 1 and focus["look_at"] == pytest.approx(boxes["boxes"][0]["centre"])
     # The readable default leaves the source and the preview off; switch them on to see every layer.
     shown = page.evaluate("fetch('/api/viewer').then(r => r.json())")["display"]
     assert shown["layers"]["source"] is False and shown["layers"]["preview"] is False and shown["layers"]["warped"]

@@ -191,6 +191,13 @@ class ExportCreate(BaseModel):
     overwrite: bool = False
 
 
+class FocusBox(BaseModel):
+    """Which box of the fit on screen the cameras look at."""
+
+    model_config = ConfigDict(extra="forbid")
+    box: int = Field(..., ge=0, description="index into the fit's boxes (the box list's `box`)")
+
+
 class DisplayUpdate(BaseModel):
     """Display settings of the 3D view (any subset)."""
 

@@ -108,6 +108,7 @@ class Viewer:
         self._debouncer: Debouncer | None = None
         self.last_preview: dict | None = None
         self.live: LiveSession | None = None
+        self._focus: dict | None = None
 
     # Lifecycle.
 
@@ -239,11 +240,33 @@ class Viewer:
                 "static_boxes": bool(self.static_boxes.value),
                 "layers": {k: bool(b.value) for k, b in self.layer_boxes.items()}}
 
+    def focus_box(self, box: int) -> dict:
+        """Point every open view's camera at box ``box`` of the fit on screen, from above and
+        behind it as the sensor sees it: ``{"box", "look_at", "position", "views"}``.
+        ``ValueError`` without a fit on screen or for a box the fit does not have."""
+        s = self._scene
+        if s is None or s.fit is None:
+            raise ValueError("focusing a box needs a labelled pair on screen")
+        if not 0 <= int(box) < len(s.fit.boxes):
+            raise ValueError(f"box {box} is not a box of fit {s.fit_id} (it has {len(s.fit.boxes)})")
+        centre = np.asarray(s.fit.boxes[int(box), :3], dtype=np.float64)
+        away = centre[:2] / max(float(np.hypot(*centre[:2])), 1e-6)  # from the sensor towards the box
+        reach = 4.0 + float(np.max(s.fit.boxes[int(box), 3:5]))
+        position = centre + np.array([-away[0] * reach, -away[1] * reach, 0.6 * reach])
+        clients = list(self.server.get_clients().values())
+        for client in clients:
+            with client.atomic():
+                client.camera.look_at = tuple(centre)
+                client.camera.position = tuple(position)
+        self._focus = {"box": int(box), "look_at": centre.tolist(), "position": position.tolist(), "views": len(clients)}
+        return self._focus
+
     def info(self) -> dict:
         """What ``GET /api/viewer`` returns: where it listens, what it shows, display, sliders."""
         s = self._scene
         live = self.live
         return {
+            "focus": self._focus,
             "port": self.port, "url": self.url, "host": self.host,
             "pair": None if s is None else {"project": s.project, "pair_id": s.pair_id, "name": s.name,
                                             "fit_id": s.fit_id, "has_gt": s.gt_flow is not None,
@@ -356,6 +379,7 @@ class Viewer:
         t0 = time.perf_counter()
         with self._lock:
             self._scene = scene
+            self._focus = None
             self._preview_rows = None
             if scene.fit is not None:
                 region = evaluation_mask(scene.pc1, ground=scene.ground1)
