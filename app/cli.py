@@ -353,8 +353,8 @@ def status(
         return
     lines = [f"project {s['project']} ({s['path']})",
              f"pairs {s['pairs']}: " + ", ".join(f"{k} {v}" for k, v in s["counts"].items()),
-             f"frames {s['frames']}, fits {s['fits']}, label sets {s['label_sets']}, reviews {s['reviews']}, "
-             f"exports {s['exports']}"]
+             f"frames {s['frames']}, fits {s['fits']} ({s['edited']} pairs on an edited revision), "
+             f"label sets {s['label_sets']}, reviews {s['reviews']}, exports {s['exports']}"]
     if s["mean_quality"] is not None:
         lines.append(f"mean quality {s['mean_quality']:.3f} m (mean distance of the warped source to the target; lower is better)")
     if s["mean_epe3d"] is not None:
@@ -426,6 +426,34 @@ def inspect(
         _fail(f"--frame must be auto, lidar or camera, not {frame!r}")
     with _errors_end_in_one_line():
         typer.echo(describe(path, kind=kind, frame=None if frame == "auto" else frame))
+
+
+@app.command()
+def fits(
+    project: str = typer.Argument(..., help="Project folder or name."),
+    pair: int = typer.Argument(..., min=1, help="Pair id."),
+    as_json: bool = typer.Option(False, "--json", help="Print the revisions as JSON."),
+) -> None:
+    """A pair's fit revisions, newest first: which is current and which a reviewer accepted."""
+    with _project(project, as_json=as_json) as store:
+        rows = store.fits.select(pair)
+        current = store.pairs.get(pair)["fit_id"]
+        accepted = {r["fit_id"] for r in store.reviews.select(pair) if r["decision"] == "accept"}
+    out = [{"id": r["id"], "state": r["state"], "origin": r["origin"], "author": r["author"],
+            "parent_fit_id": r["parent_fit_id"], "started_at": r["started_at"], "quality": r["quality"],
+            "epe3d": r["epe3d"], "mdyn": r["mdyn"], "n_kept": r["n_kept"], "edit_log": r["edit_log"],
+            "current": r["id"] == current, "accepted": r["id"] in accepted} for r in rows]
+    if as_json:
+        _emit("fits", {"pair_id": pair, "fits": out})
+        return
+    typer.echo(f"{'fit':>5} {'state':<11} {'origin':<7} {'parent':>6} {'author':<10} {'quality':>8} {'EPE3D':>8} "
+               f"{'mDyn':>7} {'kept':>5}  started")
+    for r in out:
+        mark = ("*" if r["current"] else " ") + ("A" if r["accepted"] else " ")
+        typer.echo(f"{r['id']:>5} {r['state']:<11} {r['origin']:<7} {_fmt(r['parent_fit_id'], 'd'):>6} "
+                   f"{(r['author'] or '-')[:10]:<10} {_fmt(r['quality']):>8} {_fmt(r['epe3d']):>8} {_fmt(r['mdyn']):>7} "
+                   f"{_fmt(r['n_kept'], 'd'):>5}  {(r['started_at'] or '')[:19]} {mark}")
+    typer.echo("* current revision, A accepted by a reviewer")
 
 
 @app.command()

@@ -69,11 +69,11 @@ def store(tmp_path):
 
 
 def test_schema_version_matches_the_migrations_and_pragmas_are_set(store):
-    assert SCHEMA_VERSION == len(migrations.pending(_memory_db())) == 2
+    assert SCHEMA_VERSION == len(migrations.pending(_memory_db())) == 3
     assert store.db.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
     assert store.db.journal_mode == "wal"
     assert store.db.execute("PRAGMA foreign_keys").fetchone()[0] == 1
-    assert [m.name for m in migrations.applied(store.db)] == ["0001_initial", "0002_challenge_metric"]
+    assert [m.name for m in migrations.applied(store.db)] == ["0001_initial", "0002_challenge_metric", "0003_fit_revisions"]
     assert {"frames", "pairs", "fits", "label_sets", "reviews", "exports", "jobs"} <= set(store.db.table_names())
     assert store.integrity_check() == "ok"
     # Foreign keys are enforced: a pair cannot point at frames that do not exist.
@@ -363,6 +363,26 @@ def test_init_review_and_status_text(tmp_path):
     assert res.exit_code == 2 and "accept or reject" in res.output
     res = runner.invoke(app, ["status", str(root)])
     assert res.exit_code == 0 and "accepted 2" in res.output and "mean quality 0.300 m" in res.output
+    assert "(0 pairs on an edited revision)" in res.output
+
+
+def test_fits_command_lists_a_pairs_revisions(tmp_path):
+    root = _labelled_project(tmp_path)
+    with Store.open(root) as s:
+        newer = _fake_fit(s, 1, 0.15)
+        first = s.fits.get(newer)["parent_fit_id"]
+    runner.invoke(app, ["review", str(root), "1", "accept", "--reviewer", "ana", "--fit", str(newer)])
+    res = runner.invoke(app, ["fits", str(root), "1", "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.output)
+    assert out["schema"] == "sfl.fits" and [f["id"] for f in out["fits"]] == [newer, first]
+    top = out["fits"][0]
+    assert top["current"] and top["accepted"] and top["origin"] == "auto" and top["parent_fit_id"] == first
+    assert not out["fits"][1]["current"] and not out["fits"][1]["accepted"]
+    res = runner.invoke(app, ["fits", str(root), "1"])
+    assert res.exit_code == 0 and "* current revision" in res.output and f"{newer:>5} ok" in res.output
+    res = runner.invoke(app, ["fits", str(root), "9"])
+    assert res.exit_code != 0 and "9" in res.output and "Traceback" not in res.output
 
 
 def test_status_and_pairs_do_not_import_torch_or_open3d(tmp_path):
@@ -396,10 +416,31 @@ def test_a_version_1_project_is_migrated_on_open_and_keeps_its_rows(tmp_path):
         _fake_fit(s, ids[0], 0.1)
     conn = sqlite3.connect(tmp_path / "old" / "project.db")
     conn.executescript("DROP INDEX idx_pairs_mdyn; ALTER TABLE pairs DROP COLUMN mdyn; ALTER TABLE fits DROP COLUMN mdyn; "
-                       "DELETE FROM _sqlite_migrations WHERE name = '0002_challenge_metric'; PRAGMA user_version = 1;")
+                       "ALTER TABLE fits DROP COLUMN parent_fit_id; ALTER TABLE fits DROP COLUMN origin; "
+                       "ALTER TABLE fits DROP COLUMN author; ALTER TABLE fits DROP COLUMN edit_log; "
+                       "DELETE FROM _sqlite_migrations WHERE name IN ('0002_challenge_metric', '0003_fit_revisions'); "
+                       "PRAGMA user_version = 1;")
     conn.close()
     with Store.open(tmp_path / "old") as s:
-        assert s.info()["schema_version"] == SCHEMA_VERSION == 2
+        assert s.info()["schema_version"] == SCHEMA_VERSION == 3
         row = s.pairs.get(ids[0])
         assert row["quality"] == pytest.approx(0.1) and row["mdyn"] is None and row["fit"]["mdyn"] is None
-        assert [m.name for m in migrations.applied(s.db)][-1] == "0002_challenge_metric"
+        assert row["fit"]["origin"] == "auto" and row["fit"]["parent_fit_id"] is None
+        assert [m.name for m in migrations.applied(s.db)][-1] == "0003_fit_revisions"
+
+
+def test_fits_are_revisions_with_a_parent_origin_and_author(store):
+    ids = _fill(store, 1)
+    first = _fake_fit(store, ids[0], 0.3)
+    second = _fake_fit(store, ids[0], 0.2)
+    assert store.fits.get(first)["parent_fit_id"] is None and store.fits.get(second)["parent_fit_id"] == first
+    edited = store.fits.begin(ids[0], job_id=None, preset="fast", origin="edited", author="ana",
+                              edit_log=[{"op": "set_static", "box": 3}])
+    assert edited["parent_fit_id"] == second and edited["origin"] == "edited" and edited["author"] == "ana"
+    assert edited["edit_log"] == [{"op": "set_static", "box": 3}]
+    store.fits.finish(edited["id"], {"ok": True, "quality": 0.1, "outlier_share": 0.0, "config": {"a": 1},
+                                     "n_boxes": 3, "n_kept": 1, "n_dynamic": 5, "final_loss": 0.1, "seconds": 0.1})
+    assert [f["id"] for f in store.fits.select(ids[0])] == [edited["id"], second, first]  # every revision kept
+    assert store.summary()["edited"] == 1
+    with pytest.raises(ValueError, match="origin"):
+        store.fits.begin(ids[0], job_id=None, preset="fast", origin="magic")

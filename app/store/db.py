@@ -221,7 +221,8 @@ class Store:
 
         Keys: ``project``, ``path``, ``db_schema_version``, ``pairs`` (total), ``frames``, ``counts``
         (by status), ``with_gt``, ``mean_quality`` and ``mean_epe3d`` (over pairs with a current fit;
-        None when none), ``challenge`` (the Argoverse 2 challenge metric pooled over the pairs
+        None when none), ``edited`` (pairs whose current fit is a reviewer's edit), ``challenge``
+        (the Argoverse 2 challenge metric pooled over the pairs
         that have it, :meth:`PairTable.challenge`, or None), ``mdyn`` (its mean dynamic error, or
         None), ``fits``, ``label_sets``, ``reviews``, ``exports``, ``failed`` (count),
         ``failures`` (up to ``failures`` rows ``{"pair_id", "name", "error"}``), ``next_review``
@@ -242,7 +243,7 @@ class Store:
         return {
             "project": info["name"], "path": info["path"], "db_schema_version": info["schema_version"],
             "pairs": agg["pairs"], "frames": n["frames"], "counts": counts, "with_gt": agg["with_gt"],
-            "mean_quality": agg["mean_quality"], "mean_epe3d": agg["mean_epe3d"],
+            "mean_quality": agg["mean_quality"], "mean_epe3d": agg["mean_epe3d"], "edited": agg["edited"],
             "mdyn": None if challenge is None else challenge["mdyn"], "challenge": challenge,
             "fits": n["fits"],
             "label_sets": n["label_sets"], "reviews": n["reviews"], "exports": n["exports"],

@@ -14,6 +14,7 @@ FITS_DIR = "fits"
 def _fit_row(row: dict) -> dict:
     row["config"] = from_json(row["config"])
     row["metrics"] = from_json(row["metrics"])
+    row["edit_log"] = from_json(row["edit_log"])
     return row
 
 
@@ -24,7 +25,9 @@ class FitTable(Table):
         """Fit row: ``id, pair_id, job_id, state, prev_status, preset, config`` (dict), ``path,
         ground_path`` (relative to the project), ``checksum, final_loss, quality, outlier_share,
         n_boxes, n_kept, n_dynamic, epe3d, mdyn, metrics`` (dict or None), ``seconds, software_version,
-        worker, error, error_detail, started_at, finished_at``."""
+        worker, error, error_detail, started_at, finished_at``, and the revision's ``parent_fit_id``
+        (the pair's fit it replaced), ``origin`` (auto / edited), ``author`` and ``edit_log`` (list
+        or None)."""
         row = self._one("SELECT * FROM fits WHERE id = ?", [int(fit_id)])
         if row is None:
             raise FitNotFound(fit_id)
@@ -36,20 +39,28 @@ class FitTable(Table):
             raise PairNotFound(pair_id)
         return [_fit_row(r) for r in self._q("SELECT * FROM fits WHERE pair_id = ? ORDER BY id DESC", [int(pair_id)])]
 
-    def begin(self, pair_id: int, *, job_id: int | None, preset: str) -> dict:
+    def begin(self, pair_id: int, *, job_id: int | None, preset: str, origin: str = "auto",
+              author: str | None = None, edit_log: list | None = None) -> dict:
         """Record that pair ``pair_id`` is being fitted: a ``running`` fit row, pair status
-        ``labelling``. Returns the fit row (its ``path`` / ``ground_path`` say where the files go)."""
+        ``labelling``. The new revision's parent is the pair's current fit; ``origin``, ``author``
+        and ``edit_log`` say where it comes from. Returns the fit row (its ``path`` /
+        ``ground_path`` say where the files go)."""
+        from .schema import FIT_ORIGINS
+
+        if origin not in FIT_ORIGINS:
+            raise ValueError(f"origin must be one of {', '.join(FIT_ORIGINS)}, got {origin!r}")
         now = utc_now()
         with self.store.write() as db:
-            pair = self._one("SELECT status FROM pairs WHERE id = ?", [int(pair_id)])
+            pair = self._one("SELECT status, fit_id FROM pairs WHERE id = ?", [int(pair_id)])
             if pair is None:
                 raise PairNotFound(pair_id)
             if pair["status"] == "labelling":
                 raise ConflictError(f"pair {pair_id} is already being labelled")
             cur = db.execute(
-                "INSERT INTO fits (pair_id, job_id, state, prev_status, preset, started_at, software_version) "
-                "VALUES (?, ?, 'running', ?, ?, ?, ?)",
-                [int(pair_id), job_id, pair["status"], preset, now, software_version()],
+                "INSERT INTO fits (pair_id, job_id, state, prev_status, preset, started_at, software_version, "
+                "parent_fit_id, origin, author, edit_log) VALUES (?, ?, 'running', ?, ?, ?, ?, ?, ?, ?, ?)",
+                [int(pair_id), job_id, pair["status"], preset, now, software_version(), pair["fit_id"], origin,
+                 author, None if edit_log is None else to_json(edit_log)],
             )
             fit_id = int(cur.lastrowid)
             stem = f"{FITS_DIR}/{int(pair_id):06d}/fit_{fit_id:06d}"

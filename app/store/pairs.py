@@ -154,13 +154,15 @@ class PairTable(Table):
         return counts
 
     def aggregate(self) -> dict:
-        """``{"pairs", "with_gt", "mean_quality", "mean_epe3d", "with_mdyn"}`` over every pair (means
-        over the pairs that have the figure; None when none has; with_mdyn: pairs whose current
-        fit has the challenge metric)."""
+        """``{"pairs", "with_gt", "mean_quality", "mean_epe3d", "with_mdyn", "edited"}`` over every
+        pair (means over the pairs that have the figure; None when none has; with_mdyn: pairs whose
+        current fit has the challenge metric; edited: pairs whose current fit is a reviewer's edit)."""
         row = self._one(f"SELECT count(*) AS pairs, sum({_HAS_GT}) AS with_gt, avg(p.quality) AS q, "
-                        "avg(p.epe3d) AS e, count(p.mdyn) AS m FROM pairs p")
+                        "avg(p.epe3d) AS e, count(p.mdyn) AS m, "
+                        "(SELECT count(*) FROM pairs p2 JOIN fits f ON f.id = p2.fit_id WHERE f.origin = 'edited') AS ed "
+                        "FROM pairs p")
         return {"pairs": row["pairs"], "with_gt": row["with_gt"] or 0, "mean_quality": row["q"],
-                "mean_epe3d": row["e"], "with_mdyn": row["m"]}
+                "mean_epe3d": row["e"], "with_mdyn": row["m"], "edited": row["ed"] or 0}
 
     def challenge_sums(self, key: str = "buckets") -> list[dict]:
         """The challenge metric's bucket sums pooled over the current fits of every pair (what the

@@ -196,7 +196,25 @@ def m0002_challenge_metric(db: Database) -> None:
     db.execute("CREATE INDEX idx_pairs_mdyn ON pairs (mdyn)")
 
 
-SCHEMA_VERSION = 2
+FIT_ORIGINS: tuple[str, ...] = ("auto", "edited")
+"""Where a fit revision comes from: the labeller, or a reviewer's edit of another revision."""
+
+
+@migrations(name="0003_fit_revisions")
+def m0003_fit_revisions(db: Database) -> None:
+    """Fits are revisions of a pair's labels: the revision each one replaced (``parent_fit_id``,
+    earlier fits get the pair's previous finished fit), where it comes from (``origin``: auto or
+    edited), who made it (``author``, NULL for the labeller) and, for edits, the list of
+    operations (``edit_log``, JSON)."""
+    db.execute("ALTER TABLE fits ADD COLUMN parent_fit_id INTEGER REFERENCES fits(id)")
+    db.execute(f"ALTER TABLE fits ADD COLUMN origin TEXT NOT NULL DEFAULT 'auto' CHECK (origin IN {sql_in(FIT_ORIGINS)})")
+    db.execute("ALTER TABLE fits ADD COLUMN author TEXT")
+    db.execute("ALTER TABLE fits ADD COLUMN edit_log TEXT")
+    db.execute("UPDATE fits SET parent_fit_id = (SELECT max(f.id) FROM fits f WHERE f.pair_id = fits.pair_id "
+               "AND f.id < fits.id AND f.state = 'ok')")
+
+
+SCHEMA_VERSION = 3
 """Version of the schema this sfl writes: the number of migrations above (a test checks they agree)."""
 
 
