@@ -67,7 +67,7 @@ def test_every_api_route_has_a_docstring_and_is_in_the_openapi_schema(client):
 
     routes = [r for router in ROUTERS for r in router.routes] + list(client.app.routes)
     api_routes = [r for r in routes if getattr(r, "path", "").startswith("/api")]
-    assert len(api_routes) == 28
+    assert len(api_routes) == 29
     for route in api_routes:
         assert route.endpoint.__doc__, f"{route.path} has no docstring"
         for method in route.methods - {"HEAD"}:
@@ -267,6 +267,28 @@ def test_the_box_list_of_a_pair_worst_first(client):
     client.post("/api/projects/demo/pairs/3/view")
     assert "labelled pair" in _error(client.post("/api/viewer/focus", json={"box": 0}), 422)
     _error(client.get("/api/projects/demo/pairs/99/boxes"), 404)
+
+
+def test_an_edit_is_a_new_revision_and_a_stale_one_is_refused(client, projects):
+    pair = client.get("/api/projects/demo/pairs/1").json()
+    base = pair["fit_id"]
+    box = client.get("/api/projects/demo/pairs/1/boxes").json()["boxes"][0]
+    res = client.post("/api/projects/demo/pairs/1/edits",
+                      json={"base_fit_id": base, "author": "ana", "ops": [{"op": "set_static", "box": box["box"]}]})
+    assert res.status_code == 201, res.text
+    fit, after = res.json()["fit"], res.json()["pair"]
+    assert fit["origin"] == "edited" and fit["parent_fit_id"] == base and fit["author"] == "ana"
+    assert fit["edit_log"] == [{"op": "set_static", "box": box["box"]}] and after["fit_id"] == fit["id"]
+    assert fit["n_dynamic"] < pair["fit"]["n_dynamic"] and fit["state"] == "ok"
+    assert fit["epe3d"] is not None and fit["metrics"]["epe3d"] == pytest.approx(fit["epe3d"])  # recomputed
+    assert [f["id"] for f in client.get("/api/projects/demo/pairs/1/fits").json()["fits"]][:2] == [fit["id"], base]
+    assert client.get("/api/projects/demo").json()["edited"] == 1
+    stale = _error(client.post("/api/projects/demo/pairs/1/edits",
+                               json={"base_fit_id": base, "author": "bo", "ops": [{"op": "delete", "box": 0}]}), 409)
+    assert f"you edited fit #{base}" in stale and "nothing was saved" in stale
+    assert "unknown edit" in _error(client.post("/api/projects/demo/pairs/1/edits", json={
+        "base_fit_id": fit["id"], "author": "bo", "ops": [{"op": "paint", "box": 0}]}), 422)
+    assert client.get("/api/projects/demo/pairs/1").json()["fit_id"] == fit["id"]  # nothing saved
 
 
 def test_a_decision_names_the_fit_it_judged(client):

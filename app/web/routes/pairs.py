@@ -11,7 +11,7 @@ from app.store import SORT_KEYS, PairFilter
 
 from .deps import StateDep, StoreDep
 from .errors import ERROR_RESPONSES
-from .schemas import NextPair, PairPage
+from .schemas import FitEdit, NextPair, PairPage
 
 router = APIRouter(prefix="/api/projects/{project}/pairs", tags=["pairs"], responses=ERROR_RESPONSES)
 
@@ -82,3 +82,15 @@ def read_pair_boxes(store: StoreDep, pair_id: PairId) -> dict:
         raise ConflictError(f"pair {pair_id} has no fit yet; label it first")
     boxes = box_table(scene.pc1, scene.fit, scene.pc2, ground=scene.ground1, gt_flow=scene.gt_flow, dt=scene.dt)
     return {"fit_id": scene.fit_id, "dt_s": scene.dt, "has_gt": scene.gt_flow is not None, "boxes": boxes}
+
+
+@router.post("/{pair_id}/edits", status_code=201)
+def create_edit(store: StoreDep, pair_id: PairId, body: FitEdit) -> dict:
+    """Save a reviewer's corrections of the current fit as a new revision (origin ``edited``, the
+    base as its parent, the operations as its edit log; flow, quality and metrics recomputed):
+    ``{"fit", "pair"}``. 409 when ``base_fit_id`` is not the current fit any more; 422 for a bad
+    operation (nothing saved)."""
+    from app.editing import edit_pair
+
+    fit = edit_pair(store, pair_id, base_fit_id=body.base_fit_id, ops=body.ops, author=body.author)
+    return {"fit": fit, "pair": store.pairs.get(pair_id)}

@@ -191,6 +191,17 @@ class ExportCreate(BaseModel):
     overwrite: bool = False
 
 
+class FitEdit(BaseModel):
+    """A reviewer's corrections of the pair's current fit (see :mod:`sfl_core.labeller.edit`)."""
+
+    model_config = ConfigDict(extra="forbid")
+    base_fit_id: int = Field(..., ge=1, description="the revision edited; 409 when it is no longer current")
+    author: str = Field(..., min_length=1, max_length=100)
+    ops: list[dict[str, Any]] = Field(..., min_length=1, max_length=1000, description=(
+        "operations in order: {op: set_motion, box, dx, dy, dyaw} (per frame, relative to the ego motion), "
+        "{op: set_static, box}, {op: set_dynamic, box}, {op: delete, box}"))
+
+
 class FocusBox(BaseModel):
     """Which box of the fit on screen the cameras look at."""
 

@@ -1,0 +1,93 @@
+"""A reviewer's corrections of a fit: set a box's motion, make it static or dynamic, delete it.
+
+Each operation is a dict with an ``op`` and the ``box`` it acts on (an index into ``fit.boxes``):
+
+- ``{"op": "set_motion", "box": k, "dx": m, "dy": m, "dyaw": rad}``: the box moves by this planar
+  motion per frame relative to the ego motion (x-y in the target frame, the turn about the box's
+  ego-moved centre: the labeller's own box motion, :func:`~sfl_core.labeller.flow.box_transforms`);
+  a box that did not move its rows starts to.
+- ``{"op": "set_static", "box": k}``: its rows move with the ego motion only; the box stays in the
+  fit, not kept.
+- ``{"op": "set_dynamic", "box": k}``: the box moves its rows with its fitted motion; its rows are
+  the finite non-ground source rows inside it that no other kept box moves.
+- ``{"op": "delete", "box": k}``: as ``set_static``, and its motion probability drops to 0.
+
+Operations apply in order; the flow of every row is then recomputed as the labeller computes it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..ops.boxes import points_in_boxes
+from .fit import MotionFit
+from .flow import box_transforms, rigid_flow
+
+EDIT_OPS: tuple[str, ...] = ("set_motion", "set_static", "set_dynamic", "delete")
+
+
+def _box(op: dict, n_boxes: int) -> int:
+    k = op.get("box")
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= int(k) < n_boxes:
+        raise ValueError(f"edit {op!r} names box {k!r}; the fit has boxes 0 to {n_boxes - 1}")
+    return int(k)
+
+
+def _number(op: dict, key: str) -> float:
+    v = op.get(key, 0.0)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+        raise ValueError(f"edit {op!r}: {key} must be a finite number")
+    return float(v)
+
+
+def edit_fit(fit: MotionFit, points: np.ndarray, ops: list[dict]) -> MotionFit:
+    """``fit`` with the operations ``ops`` (module docstring) applied, flow recomputed.
+
+    points: (N,3) the source scan (every row, its sensor frame), as the fit was made on.
+    ``ValueError`` naming the operation when one is unknown or out of range; ``fit`` is not changed.
+    """
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape != (len(fit.flow), 3):
+        raise ValueError(f"points must be the fit's ({len(fit.flow)}, 3) source scan, got {pts.shape}")
+    if not isinstance(ops, (list, tuple)) or not ops:
+        raise ValueError("give at least one edit operation")
+    K = len(fit.boxes)
+    box_T = fit.box_T.astype(np.float64).copy()
+    kept = fit.kept.copy()
+    prob = fit.motion_prob.astype(np.float64).copy()
+    point_box = fit.point_box.copy()
+    finite = np.isfinite(pts).all(axis=1)
+    ground = fit.ground1 if fit.ground1 is not None else np.zeros(len(pts), bool)
+
+    def move_rows(k: int) -> None:
+        inside = points_in_boxes(pts, fit.boxes[k:k + 1]) == 0
+        point_box[inside & finite & ~ground & (point_box < 0)] = k
+        kept[k] = True
+
+    for op in ops:
+        if not isinstance(op, dict) or op.get("op") not in EDIT_OPS:
+            raise ValueError(f"unknown edit {op!r}; operations are {', '.join(EDIT_OPS)}")
+        k = _box(op, K)
+        if op["op"] == "set_motion":
+            motion = np.array([[_number(op, "dyaw"), _number(op, "dx"), _number(op, "dy")]])
+            box_T[k] = box_transforms(fit.ego_T, fit.boxes[k:k + 1], motion)[0]
+            if not kept[k]:
+                move_rows(k)
+        elif op["op"] == "set_dynamic":
+            if not kept[k]:
+                move_rows(k)
+        else:  # set_static, delete
+            point_box[point_box == k] = -1
+            kept[k] = False
+            if op["op"] == "delete":
+                prob[k] = 0.0
+    flow = rigid_flow(pts, finite, fit.ego_T, box_T, point_box)
+    info = dict(fit.info, edits=list(fit.info.get("edits", [])) + [dict(op) for op in ops])
+    return MotionFit(
+        ego_T=fit.ego_T, boxes=fit.boxes, box_T=box_T, motion_prob=prob, kept=kept,
+        box_points=np.bincount(point_box[point_box >= 0], minlength=K)[:K].astype(np.int64),
+        point_box=point_box, flow=flow, loss_history=fit.loss_history, timings=dict(fit.timings),
+        config=fit.config, info=info, ground1=fit.ground1,
+    )

@@ -1,0 +1,62 @@
+"""A reviewer's corrections of a fit (sfl_core.labeller.edit) against the synthetic truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from web_helpers import oracle_fit
+
+from sfl_core.labeller.edit import edit_fit
+from sfl_core.synthetic import simulate_pair
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return simulate_pair("benchmark", seed=3)
+
+
+def _epe(fit, pair, rows):
+    return float(np.linalg.norm(fit.flow[rows] - pair.flow[rows], axis=1).mean())
+
+
+def test_static_then_motion_back_restores_the_truth(sim):
+    pair, fit = sim.pair, oracle_fit(sim)
+    k = int(np.flatnonzero(fit.kept & (fit.box_points > 100))[0])
+    rows = fit.point_box == k
+    still = edit_fit(fit, pair.pc1, [{"op": "set_static", "box": k}])
+    assert not still.kept[k] and not (still.point_box == k).any() and _epe(still, pair, rows) > 0.05
+    assert np.array_equal(fit.point_box == k, rows)  # the input fit is unchanged
+    # The ego motion alone for those rows, exactly.
+    p = pair.pc1[rows].astype(np.float64)
+    ego = p @ fit.ego_T[:3, :3].T + fit.ego_T[:3, 3] - p
+    np.testing.assert_allclose(still.flow[rows], ego, atol=1e-5)
+    # Typing the box's true motion back (relative to the ego motion) makes it move again.
+    c = np.append(sim.boxes1[k, :3], 1.0)
+    rel = (sim.box_T[k] @ c)[:3] - (fit.ego_T @ c)[:3]
+    turn = sim.box_T[k][:3, :3] @ fit.ego_T[:3, :3].T
+    back = edit_fit(still, pair.pc1, [{"op": "set_motion", "box": k, "dx": rel[0], "dy": rel[1],
+                                       "dyaw": float(np.arctan2(turn[1, 0], turn[0, 0]))}])
+    assert back.kept[k] and _epe(back, pair, back.point_box == k) < 0.03
+    assert len(back.info["edits"]) == 2
+
+
+def test_delete_and_set_dynamic(sim):
+    pair, fit = sim.pair, oracle_fit(sim)
+    k = int(np.flatnonzero(fit.kept)[0])
+    gone = edit_fit(fit, pair.pc1, [{"op": "delete", "box": k}])
+    assert gone.motion_prob[k] == 0.0 and not gone.kept[k]
+    again = edit_fit(gone, pair.pc1, [{"op": "set_dynamic", "box": k}])
+    assert again.kept[k] and (again.point_box == k).sum() > 0
+    assert again.box_points[k] == (again.point_box == k).sum()
+
+
+@pytest.mark.parametrize("ops, match", [
+    ([], "at least one"),
+    ([{"op": "paint", "box": 0}], "unknown edit"),
+    ([{"op": "set_static", "box": 999}], "names box 999"),
+    ([{"op": "set_motion", "box": 0, "dx": float("nan")}], "finite number"),
+    ([{"op": "set_motion", "box": 0, "dx": "far"}], "finite number"),
+])
+def test_bad_edits_are_refused_with_a_sentence(sim, ops, match):
+    with pytest.raises(ValueError, match=match):
+        edit_fit(oracle_fit(sim), sim.pair.pc1, ops)
