@@ -289,6 +289,11 @@ def test_an_edit_is_a_new_revision_and_a_stale_one_is_refused(client, projects):
     assert "unknown edit" in _error(client.post("/api/projects/demo/pairs/1/edits", json={
         "base_fit_id": fit["id"], "author": "bo", "ops": [{"op": "paint", "box": 0}]}), 422)
     assert client.get("/api/projects/demo/pairs/1").json()["fit_id"] == fit["id"]  # nothing saved
+    # "Fit motion": the box's motion re-fitted to the target with the box held.
+    refit = client.post("/api/projects/demo/pairs/1/edits", json={
+        "base_fit_id": fit["id"], "author": "ana", "ops": [{"op": "fit_motion", "box": box["box"]}]})
+    assert refit.status_code == 201, refit.text
+    assert refit.json()["fit"]["parent_fit_id"] == fit["id"] and refit.json()["fit"]["n_dynamic"] > fit["n_dynamic"]
 
 
 def test_a_decision_names_the_fit_it_judged(client):

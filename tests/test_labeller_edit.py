@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from web_helpers import oracle_fit
 
-from sfl_core.labeller.edit import edit_fit
+from sfl_core.labeller.edit import box_motion, edit_fit
+from sfl_core.labeller.flow import box_transforms
 from sfl_core.synthetic import simulate_pair
 
 
@@ -60,3 +61,24 @@ def test_delete_and_set_dynamic(sim):
 def test_bad_edits_are_refused_with_a_sentence(sim, ops, match):
     with pytest.raises(ValueError, match=match):
         edit_fit(oracle_fit(sim), sim.pair.pc1, ops)
+
+
+def test_box_motion_inverts_box_transforms(sim):
+    fit = oracle_fit(sim)
+    motion = np.array([[0.05, 0.7, -0.2]])
+    T = box_transforms(fit.ego_T, fit.boxes[:1], motion)[0]
+    np.testing.assert_allclose(box_motion(fit.ego_T, fit.boxes[0], T), motion[0], atol=1e-9)
+
+
+def test_fit_motion_recovers_a_box_whose_motion_was_typed_wrong(sim):
+    pair, fit = sim.pair, oracle_fit(sim)
+    k = int(np.flatnonzero(fit.kept & (fit.box_points > 300))[0])
+    rows = fit.point_box == k
+    true = box_motion(fit.ego_T, fit.boxes[k], fit.box_T[k])
+    wrong = edit_fit(fit, pair.pc1, [{"op": "set_motion", "box": k, "dx": true[1] + 0.4, "dy": true[2] - 0.2,
+                                      "dyaw": true[0]}])
+    assert _epe(wrong, pair, rows) > 0.3
+    fixed = edit_fit(wrong, pair.pc1, [{"op": "fit_motion", "box": k}], target=pair.pc2)
+    assert _epe(fixed, pair, rows) < 0.05
+    with pytest.raises(ValueError, match="needs the target scan"):
+        edit_fit(wrong, pair.pc1, [{"op": "fit_motion", "box": k}])

@@ -11,6 +11,10 @@ Each operation is a dict with an ``op`` and the ``box`` it acts on (an index int
 - ``{"op": "set_dynamic", "box": k}``: the box moves its rows with its fitted motion; its rows are
   the finite non-ground source rows inside it that no other kept box moves.
 - ``{"op": "delete", "box": k}``: as ``set_static``, and its motion probability drops to 0.
+- ``{"op": "fit_motion", "box": k}``: the box's motion re-fitted to the target scan by robust
+  point-to-plane ICP over a planar motion (the movers pass's registration: from its current
+  motion, from no motion and from a coarse grid); the box (position, size) is the reviewer's.
+  Needs the target scan.
 
 Operations apply in order; the flow of every row is then recomputed as the labeller computes it.
 """
@@ -25,7 +29,7 @@ from ..ops.boxes import points_in_boxes
 from .fit import MotionFit
 from .flow import box_transforms, rigid_flow
 
-EDIT_OPS: tuple[str, ...] = ("set_motion", "set_static", "set_dynamic", "delete")
+EDIT_OPS: tuple[str, ...] = ("set_motion", "set_static", "set_dynamic", "delete", "fit_motion")
 
 
 def _box(op: dict, n_boxes: int) -> int:
@@ -42,10 +46,52 @@ def _number(op: dict, key: str) -> float:
     return float(v)
 
 
-def edit_fit(fit: MotionFit, points: np.ndarray, ops: list[dict]) -> MotionFit:
+def box_motion(ego_T: np.ndarray, box: np.ndarray, box_T: np.ndarray) -> np.ndarray:
+    """The planar motion ``[yaw, tx, ty]`` (relative to the ego motion, about the box's ego-moved
+    centre) of the box transform ``box_T (4,4)``: the inverse of
+    :func:`~sfl_core.labeller.flow.box_transforms` for one box ``box (7,)``."""
+    local = np.asarray(box_T, dtype=np.float64) @ np.linalg.inv(np.asarray(ego_T, dtype=np.float64))
+    yaw = float(np.arctan2(local[1, 0], local[0, 0]))
+    c_e = (np.asarray(ego_T, dtype=np.float64) @ np.append(box[:3], 1.0))[:3]
+    shift = local[:3, 3] - c_e + local[:3, :3] @ c_e
+    return np.array([yaw, shift[0], shift[1]])
+
+
+def _fit_motion(fit, pts, rows, k, box_T, target, reach: float = 3.0) -> np.ndarray:
+    """Re-fit box ``k``'s planar motion to ``target (M,3)`` from its rows ``pts[rows]``: the
+    movers pass's registration (from the current motion, no motion and a coarse grid, robust
+    point-to-plane ICP, the slide along the long side), the box held."""
+    from ..frames import apply_transform
+    from ..ops.knn import NNIndex
+    from ..preprocess.normals import estimate_normals
+    from .config import MoversConfig
+    from .movers import _register
+
+    box = fit.boxes[k].astype(np.float64)
+    warped = apply_transform(fit.ego_T, pts[rows].astype(np.float64), dtype=np.float64)
+    centre = apply_transform(fit.ego_T, box[None, :3], dtype=np.float64)[0]
+    tgt = np.asarray(target, dtype=np.float64)
+    tgt = tgt[np.isfinite(tgt).all(axis=1)]
+    near = tgt[(np.hypot(tgt[:, 0] - centre[0], tgt[:, 1] - centre[1]) < 0.5 * np.hypot(box[3], box[4]) + reach)
+               & (tgt[:, 2] > centre[2] - 0.5 * box[5] + 0.15)]  # not the road under it
+    if len(near) < 10 or len(warped) < 3:
+        raise ValueError(f"box {k} has too few rows or target rows near it to fit a motion")
+    index = NNIndex(near)
+    normals = estimate_normals(near.astype(np.float32), knn=12).astype(np.float64)
+    current = box_motion(fit.ego_T, box, box_T[k])
+    reg = _register(pts[rows].astype(np.float64), box, fit.ego_T, index, normals, current[1:], current,
+                    MoversConfig(), np.random.default_rng(0))
+    if reg is None:  # the ego motion explains the rows already: keep what the reviewer set
+        return box_T[k]
+    best = reg.best
+    return box_transforms(fit.ego_T, fit.boxes[k:k + 1], best[None])[0]
+
+
+def edit_fit(fit: MotionFit, points: np.ndarray, ops: list[dict], *, target: np.ndarray | None = None) -> MotionFit:
     """``fit`` with the operations ``ops`` (module docstring) applied, flow recomputed.
 
-    points: (N,3) the source scan (every row, its sensor frame), as the fit was made on.
+    points: (N,3) the source scan (every row, its sensor frame), as the fit was made on. target:
+    (M,3) the target scan (its sensor frame), needed by ``fit_motion`` only.
     ``ValueError`` naming the operation when one is unknown or out of range; ``fit`` is not changed.
     """
     pts = np.asarray(points)
@@ -78,6 +124,12 @@ def edit_fit(fit: MotionFit, points: np.ndarray, ops: list[dict]) -> MotionFit:
         elif op["op"] == "set_dynamic":
             if not kept[k]:
                 move_rows(k)
+        elif op["op"] == "fit_motion":
+            if target is None:
+                raise ValueError(f"edit {op!r} needs the target scan")
+            if not kept[k]:
+                move_rows(k)
+            box_T[k] = _fit_motion(fit, pts, point_box == k, k, box_T, target)
         else:  # set_static, delete
             point_box[point_box == k] = -1
             kept[k] = False

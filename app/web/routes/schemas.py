@@ -199,7 +199,8 @@ class FitEdit(BaseModel):
     author: str = Field(..., min_length=1, max_length=100)
     ops: list[dict[str, Any]] = Field(..., min_length=1, max_length=1000, description=(
         "operations in order: {op: set_motion, box, dx, dy, dyaw} (per frame, relative to the ego motion), "
-        "{op: set_static, box}, {op: set_dynamic, box}, {op: delete, box}"))
+        "{op: set_static, box}, {op: set_dynamic, box}, {op: delete, box}, {op: fit_motion, box} (re-fit its motion "
+        "to the target with the box held)"))
 
 
 class FocusBox(BaseModel):
