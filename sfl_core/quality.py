@@ -163,8 +163,9 @@ def box_table(
     ``quality`` and ``outlier_share`` (as the pair's, on its rows), ``epe``. Order: EPE when there is
     ground truth, else quality, highest first; boxes without a figure last.
     """
+    from .labeller.flow import box_motion
+
     report = report or label_quality(source_points, fit, target_points, ground=ground)
-    ego = np.asarray(fit.ego_T, dtype=np.float64)
     epe = None
     if gt_flow is not None:
         gt = _points("gt_flow", gt_flow)
@@ -172,11 +173,8 @@ def box_table(
     rows = []
     for k in np.flatnonzero(fit.kept):
         box = fit.boxes[k].astype(np.float64)
-        T = np.asarray(fit.box_T[k], dtype=np.float64)
-        c = np.append(box[:3], 1.0)
-        rel = (T @ c)[:3] - (ego @ c)[:3]
-        turn = T[:3, :3] @ ego[:3, :3].T
-        speed = float(np.hypot(rel[0], rel[1]))
+        yaw, dx, dy = box_motion(fit.ego_T, box, fit.box_T[k])
+        speed = float(np.hypot(dx, dy))
         mine = fit.point_box == k
         e = None
         if epe is not None:
@@ -189,7 +187,7 @@ def box_table(
             "box": int(k), "centre": box[:3].tolist(), "size": box[3:6].tolist(), "yaw": float(box[6]),
             "p_m": float(fit.motion_prob[k]), "speed_m_per_frame": speed,
             "speed_m_s": None if not dt else speed / float(dt),
-            "yaw_rate_deg_per_frame": float(np.degrees(np.arctan2(turn[1, 0], turn[0, 0]))),
+            "yaw_rate_deg_per_frame": float(np.degrees(yaw)),
             "n_points": int(report.box_points[k]),
             "quality": q if math.isfinite(q) else None, "outlier_share": o if math.isfinite(o) else None,
             "epe": e,

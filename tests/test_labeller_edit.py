@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from web_helpers import oracle_fit
 
-from sfl_core.labeller.edit import box_motion, edit_fit
-from sfl_core.labeller.flow import box_transforms
+from sfl_core.labeller.edit import edit_fit
+from sfl_core.labeller.flow import box_motion, box_transforms
 from sfl_core.synthetic import simulate_pair
 
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..ops.boxes import points_in_boxes
 from .fit import MotionFit
-from .flow import box_transforms, rigid_flow
+from .flow import box_motion, box_transforms, rigid_flow
 
 EDIT_OPS: tuple[str, ...] = ("set_motion", "set_static", "set_dynamic", "delete", "fit_motion")
 
@@ -46,17 +46,6 @@ def _number(op: dict, key: str) -> float:
     return float(v)
 
 
-def box_motion(ego_T: np.ndarray, box: np.ndarray, box_T: np.ndarray) -> np.ndarray:
-    """The planar motion ``[yaw, tx, ty]`` (relative to the ego motion, about the box's ego-moved
-    centre) of the box transform ``box_T (4,4)``: the inverse of
-    :func:`~sfl_core.labeller.flow.box_transforms` for one box ``box (7,)``."""
-    local = np.asarray(box_T, dtype=np.float64) @ np.linalg.inv(np.asarray(ego_T, dtype=np.float64))
-    yaw = float(np.arctan2(local[1, 0], local[0, 0]))
-    c_e = (np.asarray(ego_T, dtype=np.float64) @ np.append(box[:3], 1.0))[:3]
-    shift = local[:3, 3] - c_e + local[:3, :3] @ c_e
-    return np.array([yaw, shift[0], shift[1]])
-
-
 def _fit_motion(fit, pts, rows, k, box_T, target, reach: float = 3.0) -> np.ndarray:
     """Re-fit box ``k``'s planar motion to ``target (M,3)`` from its rows ``pts[rows]``: the
     movers pass's registration (from the current motion, no motion and a coarse grid, robust
@@ -68,13 +57,12 @@ def _fit_motion(fit, pts, rows, k, box_T, target, reach: float = 3.0) -> np.ndar
     from .movers import _register
 
     box = fit.boxes[k].astype(np.float64)
-    warped = apply_transform(fit.ego_T, pts[rows].astype(np.float64), dtype=np.float64)
     centre = apply_transform(fit.ego_T, box[None, :3], dtype=np.float64)[0]
     tgt = np.asarray(target, dtype=np.float64)
     tgt = tgt[np.isfinite(tgt).all(axis=1)]
     near = tgt[(np.hypot(tgt[:, 0] - centre[0], tgt[:, 1] - centre[1]) < 0.5 * np.hypot(box[3], box[4]) + reach)
                & (tgt[:, 2] > centre[2] - 0.5 * box[5] + 0.15)]  # not the road under it
-    if len(near) < 10 or len(warped) < 3:
+    if len(near) < 10 or int(np.count_nonzero(rows)) < 3:
         raise ValueError(f"box {k} has too few rows or target rows near it to fit a motion")
     index = NNIndex(near)
     normals = estimate_normals(near.astype(np.float32), knn=12).astype(np.float64)

@@ -1,7 +1,7 @@
 """From the kept boxes to a rigid flow for every row of the source scan (notes section 5).
 
 :func:`box_transforms` composes each box's transform (ego, then the box's own motion about its
-ego-moved centre); after the ego polish, :func:`ground_rises` or :func:`vertical_offsets` give
+ego-moved centre; :func:`box_motion` reads that motion back); after the ego polish, :func:`ground_rises` or :func:`vertical_offsets` give
 the kept boxes the rise relative to the ego motion that a yaw and an x-y shift cannot express
 (``KeepConfig.vertical``); :func:`rigid_flow` moves every row by its box's transform or by the
 ego motion. Which boxes are kept and which rows they take is :mod:`sfl_core.labeller.keep`.
@@ -128,6 +128,17 @@ def ground_rises(
             coef = np.linalg.lstsq(A[keep], near[keep, 2], rcond=None)[0]
         out[k] = float(coef[:2] @ (at_box[:2] - at_ego[:2]))
     return out
+
+
+def box_motion(ego_T: np.ndarray, box: np.ndarray, box_T: np.ndarray) -> np.ndarray:
+    """The planar motion ``[yaw, tx, ty]`` (relative to the ego motion, about the box's ego-moved
+    centre) of the box transform ``box_T (4,4)``: the inverse of
+    :func:`box_transforms` for one box ``box (7,)``."""
+    local = np.asarray(box_T, dtype=np.float64) @ np.linalg.inv(np.asarray(ego_T, dtype=np.float64))
+    yaw = float(np.arctan2(local[1, 0], local[0, 0]))
+    c_e = (np.asarray(ego_T, dtype=np.float64) @ np.append(box[:3], 1.0))[:3]
+    shift = local[:3, 3] - c_e + local[:3, :3] @ c_e
+    return np.array([yaw, shift[0], shift[1]])
 
 
 def rigid_flow(points: np.ndarray, valid: np.ndarray, ego_T: np.ndarray, box_T: np.ndarray,
