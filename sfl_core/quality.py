@@ -73,6 +73,21 @@ def _points(name: str, arr) -> np.ndarray:
     return a
 
 
+def target_distance(points: np.ndarray, target_points: np.ndarray, *, cap_m: float = DEFAULT_CAP_M,
+                    workers: int = 1) -> np.ndarray:
+    """``(P,)`` float64 each of ``points (P,3)`` (finite, the target's frame) nearest-neighbour
+    distance to the finite rows of ``target_points (M,3)``, capped at ``cap_m`` (every point
+    scores ``cap_m`` against a target with no finite row)."""
+    from scipy.spatial import cKDTree
+
+    tgt = np.asarray(target_points)
+    tgt = tgt[np.isfinite(tgt).all(axis=1)].astype(np.float64)
+    if len(tgt) == 0 or len(points) == 0:
+        return np.full(len(points), float(cap_m))
+    d, _ = cKDTree(tgt).query(np.asarray(points, dtype=np.float64), k=1, distance_upper_bound=cap_m, workers=workers)
+    return np.minimum(d, cap_m)  # misses beyond the bound come back as inf
+
+
 def label_quality(
     source_points: np.ndarray,
     fit: MotionFit,
@@ -92,8 +107,6 @@ def label_quality(
     cap_m: distances are clipped to this (m); outlier_m: a row farther than this is an outlier.
     workers: threads for the KD-tree query (-1 = all cores).
     """
-    from scipy.spatial import cKDTree
-
     src = _points("source_points", source_points)
     tgt = _points("target_points", target_points)
     n = fit.flow.shape[0]
@@ -113,13 +126,7 @@ def label_quality(
     if ground is not None:
         scored &= ~ground
     rows = np.flatnonzero(scored)
-    tgt = tgt[np.isfinite(tgt).all(axis=1)].astype(np.float64)
-
-    if len(tgt) == 0 or len(rows) == 0:
-        d = np.full(len(rows), cap_m)
-    else:
-        d, _ = cKDTree(tgt).query(warped[rows], k=1, distance_upper_bound=cap_m, workers=workers)
-        d = np.minimum(d, cap_m)  # misses beyond the bound come back as inf
+    d = target_distance(warped[rows], tgt, cap_m=cap_m, workers=workers)
 
     K = fit.boxes.shape[0]
     out = d > outlier_m

@@ -185,9 +185,10 @@ class PairScene:
         finite), or None without a fit."""
         if self.fit is None:
             return None
+        from sfl_core.frames import apply_transform
+
         p = self.pc1.astype(np.float64)
-        ego = p @ np.asarray(self.fit.ego_T, dtype=np.float64)[:3, :3].T + np.asarray(self.fit.ego_T)[:3, 3] - p
-        return np.linalg.norm(self.fit.flow - ego, axis=1).astype(np.float32)
+        return np.linalg.norm(self.fit.flow - (apply_transform(self.fit.ego_T, p) - p), axis=1).astype(np.float32)
 
     @cached_property
     def residual(self) -> np.ndarray | None:
@@ -196,15 +197,12 @@ class PairScene:
         None without a fit."""
         if self.fit is None:
             return None
-        from scipy.spatial import cKDTree
+        from sfl_core.quality import target_distance
 
         warped = self.pc1.astype(np.float64) + self.fit.flow.astype(np.float64)
         ok = np.isfinite(warped).all(axis=1)
-        tgt = self.pc2[np.isfinite(self.pc2).all(axis=1)].astype(np.float64)
         out = np.full(len(warped), np.nan, np.float32)
-        if len(tgt) and ok.any():
-            d, _ = cKDTree(tgt).query(warped[ok], distance_upper_bound=RESIDUAL_CAP)
-            out[ok] = np.minimum(d, RESIDUAL_CAP)
+        out[ok] = target_distance(warped[ok], self.pc2, cap_m=RESIDUAL_CAP)
         return out
 
     @property
