@@ -27,12 +27,9 @@ def edit_pair(store: Store, pair_id: int, *, base_fit_id: int, ops: list[dict], 
     author = (author or "").strip()
     if not author:
         raise ValueError("an edit needs an author name")
-    row = store.pairs.get(pair_id)
-    if row["fit_id"] != int(base_fit_id):
-        now = "no fit" if row["fit_id"] is None else f"fit #{row['fit_id']}"
-        raise ConflictError(f"pair {pair_id} changed since you opened it: you edited fit #{int(base_fit_id)}, its "
-                            f"current one is {now}; nothing was saved, reload the pair")
     base = store.fits.get(base_fit_id)
+    if base["pair_id"] != int(pair_id):
+        raise ConflictError(f"fit #{int(base_fit_id)} is not a fit of pair {pair_id}")
     t0 = time.perf_counter()
     pair = read_pair(store.pairs.source(pair_id))
     fit, ground1 = read_fit_files(store.project_file(base["path"]),
@@ -40,7 +37,7 @@ def edit_pair(store: Store, pair_id: int, *, base_fit_id: int, ops: list[dict], 
                                   n_rows=len(pair.pc1), what=f"fit {base_fit_id} of pair {pair_id}")
     edited = edit_fit(fit, pair.pc1, ops, target=pair.pc2)  # ValueError for a bad operation: nothing recorded yet
     new = store.fits.begin(pair_id, job_id=None, preset=base["preset"], origin="edited", author=author,
-                           edit_log=[dict(op) for op in ops])
+                           edit_log=[dict(op) for op in ops], base_fit_id=base_fit_id)  # 409 when no longer current
     try:
         report = label_quality(pair.pc1, edited, pair.pc2, ground=edited.ground1)
         metrics = fit_metrics(pair, edited)

@@ -444,3 +444,8 @@ def test_fits_are_revisions_with_a_parent_origin_and_author(store):
     assert store.summary()["edited"] == 1
     with pytest.raises(ValueError, match="origin"):
         store.fits.begin(ids[0], job_id=None, preset="fast", origin="magic")
+    # An edit names the revision it was made on; checked when the revision begins, so that two
+    # edits of one revision cannot both land.
+    with pytest.raises(ConflictError, match=f"you edited fit #{second}, its current one is fit #{edited['id']}"):
+        store.fits.begin(ids[0], job_id=None, preset="fast", origin="edited", author="bo", base_fit_id=second)
+    assert [f["id"] for f in store.fits.select(ids[0])][0] == edited["id"]  # nothing recorded

@@ -40,11 +40,13 @@ class FitTable(Table):
         return [_fit_row(r) for r in self._q("SELECT * FROM fits WHERE pair_id = ? ORDER BY id DESC", [int(pair_id)])]
 
     def begin(self, pair_id: int, *, job_id: int | None, preset: str, origin: str = "auto",
-              author: str | None = None, edit_log: list | None = None) -> dict:
+              author: str | None = None, edit_log: list | None = None, base_fit_id: int | None = None) -> dict:
         """Record that pair ``pair_id`` is being fitted: a ``running`` fit row, pair status
         ``labelling``. The new revision's parent is the pair's current fit; ``origin``, ``author``
-        and ``edit_log`` say where it comes from. Returns the fit row (its ``path`` /
-        ``ground_path`` say where the files go)."""
+        and ``edit_log`` say where it comes from. base_fit_id: the revision an edit was made on;
+        :class:`ConflictError`, nothing recorded, when it is not the pair's current fit (checked in
+        the same transaction: two edits of one revision cannot both land). Returns the fit row
+        (its ``path`` / ``ground_path`` say where the files go)."""
         from .schema import FIT_ORIGINS
 
         if origin not in FIT_ORIGINS:
@@ -56,6 +58,10 @@ class FitTable(Table):
                 raise PairNotFound(pair_id)
             if pair["status"] == "labelling":
                 raise ConflictError(f"pair {pair_id} is already being labelled")
+            if base_fit_id is not None and pair["fit_id"] != int(base_fit_id):
+                now_fit = "no fit" if pair["fit_id"] is None else f"fit #{pair['fit_id']}"
+                raise ConflictError(f"pair {pair_id} changed since you opened it: you edited fit #{int(base_fit_id)}, "
+                                    f"its current one is {now_fit}; nothing was saved, reload the pair")
             cur = db.execute(
                 "INSERT INTO fits (pair_id, job_id, state, prev_status, preset, started_at, software_version, "
                 "parent_fit_id, origin, author, edit_log) VALUES (?, ?, 'running', ?, ?, ?, ?, ?, ?, ?, ?)",
