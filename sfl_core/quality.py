@@ -128,6 +128,11 @@ def label_quality(
     rows = np.flatnonzero(scored)
     d = target_distance(warped[rows], tgt, cap_m=cap_m, workers=workers)
 
+    return _summarise(fit, rows, d, cap_m, outlier_m)
+
+
+def _summarise(fit: MotionFit, rows: np.ndarray, d: np.ndarray, cap_m: float, outlier_m: float) -> QualityReport:
+    """The report of the scored ``rows`` of ``fit`` at capped distances ``d`` (one per row)."""
     K = fit.boxes.shape[0]
     out = d > outlier_m
     pb = fit.point_box[rows]
@@ -146,6 +151,65 @@ def label_quality(
         box_points=counts, n_boxes=int(K), n_kept=int(fit.kept.sum()), cap_m=float(cap_m),
         outlier_m=float(outlier_m),
     )
+
+
+class QualityTracker:
+    """:func:`label_quality` of one pair's fit while a reviewer edits it, at full resolution.
+
+    The target's KD-tree is built once; :meth:`distances` queries again only the rows whose warped
+    position moved since the last fit it saw (an edit moves one box's rows), so :meth:`report`
+    after an edit costs a fraction of :func:`label_quality` and equals it.
+
+    source_points: (N,3) float, every row of the source file, source frame. target_points: (M,3)
+    float, the target scan, its frame. ground: (N,) bool or None, rows excluded from the report.
+    """
+
+    def __init__(self, source_points: np.ndarray, target_points: np.ndarray, *, ground: np.ndarray | None = None,
+                 cap_m: float = DEFAULT_CAP_M, outlier_m: float = DEFAULT_OUTLIER_M) -> None:
+        from scipy.spatial import cKDTree
+
+        self._src = _points("source_points", source_points).astype(np.float64)
+        tgt = _points("target_points", target_points)
+        tgt = tgt[np.isfinite(tgt).all(axis=1)].astype(np.float64)
+        self._tree = cKDTree(tgt) if len(tgt) else None
+        n = len(self._src)
+        if ground is not None and (np.shape(ground) != (n,) or np.asarray(ground).dtype != np.bool_):
+            raise ValueError(f"ground must be a ({n},) bool array, got {np.asarray(ground).dtype} {np.shape(ground)}")
+        self.ground = None if ground is None else np.asarray(ground)
+        self.cap_m, self.outlier_m = float(cap_m), float(outlier_m)
+        self._warped = np.full((n, 3), np.nan)
+        self._d = np.full(n, np.nan)
+        self.last_queried = 0
+        """Rows queried by the latest :meth:`distances` call."""
+
+    def distances(self, fit: MotionFit) -> np.ndarray:
+        """``(N,)`` float64 capped nearest-target distance of every finite warped row of ``fit``
+        (NaN where the row or its flow is not finite), as :func:`target_distance` gives them."""
+        if fit.flow.shape != self._src.shape:
+            raise ValueError(f"the fit has {len(fit.flow)} rows but the tracker's source has {len(self._src)}")
+        warped = self._src + fit.flow.astype(np.float64)
+        ok = np.isfinite(warped).all(axis=1)
+        same = np.all(warped == self._warped, axis=1)
+        todo = np.flatnonzero(ok & ~same)
+        if len(todo):
+            if self._tree is None:
+                self._d[todo] = self.cap_m
+            else:
+                d, _ = self._tree.query(warped[todo], k=1, distance_upper_bound=self.cap_m)
+                self._d[todo] = np.minimum(d, self.cap_m)
+        self._d[~ok] = np.nan
+        self._warped = warped
+        self.last_queried = int(len(todo))
+        return self._d.copy()
+
+    def report(self, fit: MotionFit) -> QualityReport:
+        """The :class:`QualityReport` of ``fit`` (what :func:`label_quality` returns)."""
+        d_all = self.distances(fit)
+        scored = np.isfinite(d_all)
+        if self.ground is not None:
+            scored &= ~self.ground
+        rows = np.flatnonzero(scored)
+        return _summarise(fit, rows, d_all[rows], self.cap_m, self.outlier_m)
 
 
 def box_table(

@@ -57,6 +57,12 @@ def test_delete_and_set_dynamic(sim):
     ([{"op": "set_static", "box": 999}], "names box 999"),
     ([{"op": "set_motion", "box": 0, "dx": float("nan")}], "finite number"),
     ([{"op": "set_motion", "box": 0, "dx": "far"}], "finite number"),
+    ([{"op": "set_box", "box": 0, "length": -1.0}], "between 0.05 and 30"),
+    ([{"op": "set_box", "box": 0, "width": float("inf")}], "finite number"),
+    ([{"op": "set_box", "box": 0, "colour": 1}], "unknown field 'colour'"),
+    ([{"op": "add_box", "template": "horse", "x": 1.0, "y": 2.0}], "template must be one of"),
+    ([{"op": "add_box", "template": "car", "x": 1.0}], "x and y"),
+    ([{"op": "add_box", "template": "car", "x": 1.0, "y": 2.0, "height": 0.0}], "between 0.05"),
 ])
 def test_bad_edits_are_refused_with_a_sentence(sim, ops, match):
     with pytest.raises(ValueError, match=match):
@@ -82,3 +88,50 @@ def test_fit_motion_recovers_a_box_whose_motion_was_typed_wrong(sim):
     assert _epe(fixed, pair, rows) < 0.05
     with pytest.raises(ValueError, match="needs the target scan"):
         edit_fit(wrong, pair.pc1, [{"op": "fit_motion", "box": k}])
+
+
+def _motion_rows(fit, k):
+    return int((fit.point_box == k).sum())
+
+
+def test_moving_and_resizing_a_box_takes_the_rows_of_its_new_outline(sim):
+    from sfl_core.ops.boxes import points_in_boxes
+
+    pair, fit = sim.pair, oracle_fit(sim)
+    k = int(np.flatnonzero(fit.kept & (fit.box_points > 300))[0])
+    rows = fit.point_box == k
+    true = box_motion(fit.ego_T, fit.boxes[k], fit.box_T[k])
+    # Shrunk to half its length, the box moves only the rows still inside; the rest go static.
+    half = edit_fit(fit, pair.pc1, [{"op": "set_box", "box": k, "length": 0.5 * fit.boxes[k, 3]}])
+    assert half.boxes[k, 3] == pytest.approx(0.5 * fit.boxes[k, 3]) and fit.boxes[k, 3] != half.boxes[k, 3]
+    assert 0 < _motion_rows(half, k) < rows.sum()
+    inside = points_in_boxes(pair.pc1, half.boxes[k:k + 1]) == 0
+    assert np.array_equal(half.point_box == k, inside & rows)  # no other box's rows taken here
+    np.testing.assert_allclose(box_motion(half.ego_T, half.boxes[k], half.box_T[k]), true, atol=1e-9)
+    # Moved 20 m away, it holds none of the object and the object's rows fall back to the ego motion.
+    away = edit_fit(fit, pair.pc1, [{"op": "set_box", "box": k, "x": fit.boxes[k, 0] + 20.0}])
+    assert not (away.point_box[rows] == k).any() and _epe(away, pair, rows) > 0.05
+    # Put back where it was (as a drag back would): the same rows and flow as before.
+    back = edit_fit(away, pair.pc1, [{"op": "set_box", "box": k, "x": float(fit.boxes[k, 0])}])
+    inside = (points_in_boxes(pair.pc1, fit.boxes[k:k + 1]) == 0) & ~pair.ground1
+    assert np.array_equal(back.point_box == k, inside)  # the rows of its outline, as set_dynamic takes them
+    assert _epe(back, pair, back.point_box == k) < 0.01
+
+
+def test_a_box_added_around_a_missed_mover_and_fitted_moves_it(sim):
+    pair, fit = sim.pair, oracle_fit(sim)
+    k = int(np.flatnonzero(fit.kept & (fit.box_points > 300))[0])
+    rows = fit.point_box == k
+    missed = edit_fit(fit, pair.pc1, [{"op": "delete", "box": k}])  # the labeller missed it
+    assert _epe(missed, pair, rows) > 0.1
+    b = fit.boxes[k]
+    added = edit_fit(missed, pair.pc1, [{"op": "add_box", "template": "car", "x": float(b[0]) + 0.2,
+                                         "y": float(b[1]) - 0.1, "yaw": float(b[6]),
+                                         "length": float(b[3]) + 0.4, "width": float(b[4]) + 0.3}])
+    new = len(fit.boxes)
+    assert len(added.boxes) == new + 1 and added.kept[new] and added.motion_prob[new] == 1.0
+    assert added.boxes[new, 5] == 1.6  # the template's height, standing on the ground
+    assert abs(added.boxes[new, 2] - 0.8 - np.median(pair.pc1[pair.ground1 & (np.hypot(*(pair.pc1[:, :2] - b[:2]).T) < 3), 2])) < 0.05
+    assert (added.point_box[rows] == new).mean() > 0.9
+    fitted = edit_fit(added, pair.pc1, [{"op": "fit_motion", "box": new}], target=pair.pc2)
+    assert _epe(fitted, pair, fitted.point_box == new) < 0.05 and _epe(fitted, pair, rows) < 0.1

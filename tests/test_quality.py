@@ -159,3 +159,33 @@ def test_box_table_reports_each_kept_box_against_the_truth_worst_first():
     plain = box_table(pair.pc1, fit, pair.pc2, ground=pair.ground1)
     q = [r["quality"] for r in plain if r["quality"] is not None]
     assert q == sorted(q, reverse=True) and all(r["epe"] is None and r["speed_m_s"] is None for r in plain)
+
+
+def test_the_tracker_equals_label_quality_and_queries_only_moved_rows():
+    from sfl_core.labeller.edit import edit_fit
+    from sfl_core.quality import QualityTracker
+    from sfl_core.synthetic import simulate_pair
+    from web_helpers import oracle_fit
+
+    sim = simulate_pair("tiny", seed=2)
+    pair = sim.pair
+    fit = oracle_fit(sim, noise_m=0.03)
+    tracker = QualityTracker(pair.pc1, pair.pc2, ground=pair.ground1)
+
+    def same(a, b):
+        assert a.quality == pytest.approx(b.quality, abs=1e-12) and a.outlier_share == pytest.approx(b.outlier_share)
+        assert a.n_points == b.n_points and np.array_equal(a.box_points, b.box_points)
+        np.testing.assert_allclose(a.box_quality, b.box_quality, atol=1e-12)
+
+    same(tracker.report(fit), label_quality(pair.pc1, fit, pair.pc2, ground=pair.ground1))
+    assert tracker.last_queried == np.isfinite(pair.pc1 + fit.flow).all(axis=1).sum()
+    k = int(np.flatnonzero(fit.kept)[0])
+    edited = edit_fit(fit, pair.pc1, [{"op": "set_motion", "box": k, "dx": 0.5, "dy": 0.0, "dyaw": 0.0}])
+    same(tracker.report(edited), label_quality(pair.pc1, edited, pair.pc2, ground=pair.ground1))
+    assert 0 < tracker.last_queried == (edited.point_box == k).sum()  # only the edited box's rows
+    same(tracker.report(fit), label_quality(pair.pc1, fit, pair.pc2, ground=pair.ground1))  # and back
+    residual = tracker.distances(fit)
+    from sfl_core.quality import target_distance
+
+    ok = np.isfinite(residual)
+    np.testing.assert_allclose(residual[ok], target_distance((pair.pc1.astype(np.float64) + fit.flow)[ok], pair.pc2), atol=1e-12)
