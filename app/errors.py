@@ -74,6 +74,12 @@ class JobNotFound(NotFoundError):
     what = "job"
 
 
+class ViewNotFound(NotFoundError):
+    """No open 3D view with that token (the review page opens one: ``POST .../pairs/{id}/view``)."""
+
+    what = "3D view"
+
+
 class InvalidArgument(StoreError, ValueError):
     """A value given by the user is not allowed (bad status, sort key, decision, name, path...)."""
 

@@ -11,15 +11,16 @@ import numpy as np
 
 class ViserProbe:
     """A websocket client of a viser server: reads and decodes every message in a thread, records
-    ``(time, type, name)`` for each, and can send GUI updates as the browser does."""
+    ``(time, type, name)`` for each, and can send GUI updates as the browser does. ``path``: a
+    view's websocket path (``/view/PROJECT/PAIR/TOKEN``), as a review page's frame connects."""
 
-    def __init__(self, port: int, host: str = "127.0.0.1") -> None:
+    def __init__(self, port: int, host: str = "127.0.0.1", path: str = "") -> None:
         import viser
         import zstandard
         from websockets.sync.client import connect
 
         self._zstd = zstandard.ZstdDecompressor()
-        self.ws = connect(f"ws://{host}:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
+        self.ws = connect(f"ws://{host}:{port}{path}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
                           compression=None, open_timeout=10)
         self.log: list[tuple[float, str, str]] = []
         self.gui: dict[str, str] = {}

@@ -1,7 +1,7 @@
 """Slider-to-scene latency of the augmentation preview (8192 points; target < 200 ms).
 
-A viewer shows a ``default`` synthetic pair (about 55k points) with an oracle fit; a websocket
-client that renders nothing moves the "Box translation noise (m)" slider as a browser does and
+A view of a ``default`` synthetic pair (about 55k points) with an oracle fit; a websocket client
+of that view (as a review page's frame connects) that renders nothing moves the "Box translation noise (m)" slider as a browser does and
 times the arrival of the redrawn ``/pair/preview`` cloud. This is the whole server-side path:
 message in, debounce, label generation on 8192 rows, scene message out (browser drawing comes
 on top). Prints median / 95th percentile / max over the trials.
@@ -31,20 +31,20 @@ def main() -> None:
     viewer = Viewer(port=0, preview_points=args.points)
     viewer.start()
     try:
-        viewer.show_pair(scene)
-        probe = ViserProbe(viewer.port)
+        view = viewer.open_view("bench", 1, scene=scene)
+        probe = ViserProbe(viewer.port, path=view.path)
         probe.wait_gui("Box translation noise (m)")
         time.sleep(1.0)  # let the initial replay arrive
         lat = []
         for k in range(args.trials):
             value = round(0.1 + 1.8 * ((k * 7) % 19) / 18, 2)
-            if value == viewer.sliders["box_trans_m"].value:
+            if value == view.sliders["box_trans_m"]:
                 value = round(value + 0.05, 2)
             sent = probe.send_value("Box translation noise (m)", value)
             got = probe.wait_node("/pair/preview", after=sent)
             lat.append(1000 * (got - sent))
             time.sleep(0.15)
-        compute = 1000 * viewer.last_preview["seconds"]
+        compute = 1000 * view.last_preview["seconds"]
         probe.close()
     finally:
         viewer.stop()

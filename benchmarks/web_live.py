@@ -50,8 +50,9 @@ def main() -> None:
     prep = preprocess(pair, cfg.preprocess)
     viewer = Viewer(port=0)
     viewer.start()
-    probe = ViserProbe(viewer.port)
-    viewer.show_pair(PairScene(project="bench", pair_id=1, name="live", pc1=pair.pc1, pc2=pair.pc2))
+    view = viewer.open_view("bench", 1, scene=PairScene(project="bench", pair_id=1, name="live", pc1=pair.pc1,
+                                                        pc2=pair.pc2))
+    probe = ViserProbe(viewer.port, path=view.path)
     time.sleep(0.5)
     estimate(pair, cfg, prepared=prep)  # warm-up (torch, KD-trees)
     plain, hook, live, rates, client_rates, updates = [], [], [], [], [], []
@@ -61,7 +62,7 @@ def main() -> None:
             plain.append(fit.timings["optimize"])
             fit = estimate(pair, cfg, prepared=prep, on_step=lambda step: None, step_every=LIVE_STEP_EVERY)
             hook.append(fit.timings["optimize"])
-            session = viewer.live_session(total_iterations=cfg.optimize.iterations)
+            session = viewer.live_session("bench", 1, total_iterations=cfg.optimize.iterations)
             fit = estimate(pair, cfg, prepared=prep, on_step=session.push, step_every=LIVE_STEP_EVERY)
             session.close()
             live.append(fit.timings["optimize"])

@@ -7,6 +7,8 @@ const base = `/api/projects/${encodeURIComponent(project)}`;
 const historyKey = `sfl-history-${project}`;
 let pair = null;
 let jobTimer = null;
+let view = null; // this page's own 3D view: {view (token), path}
+const viewKey = `sfl-view-${project}-${pairId}`; // per tab: a reload keeps its view
 
 function dl(id, rows) {
   document.getElementById(id).replaceChildren(...rows.flatMap(([k, v]) => [el("dt", {}, k), el("dd", {}, v)]));
@@ -50,6 +52,8 @@ async function decide(decision) {
   const reviewer = document.getElementById("reviewer").value.trim();
   if (!reviewer) { showError("Enter your name as reviewer first."); document.getElementById("reviewer").focus(); return; }
   localStorage.setItem("sfl-reviewer", reviewer);
+  const edits = Number(document.body.dataset.edits || 0);
+  if (edits) { showError(`Save or discard your ${edits} unsaved edit${edits === 1 ? "" : "s"} first: a decision judges a saved fit.`); return; }
   try {
     const res = await api("POST", `${base}/pairs/${pairId}/reviews`,
       { decision, reviewer, note: document.getElementById("note").value, fit_id: pair.fit_id ?? null });
@@ -61,30 +65,86 @@ async function decide(decision) {
   } catch (e) { showError(e.message); }
 }
 
+function showBoxes(boxes, selected) {
+  // The kept boxes of the fit on screen (the draft's while it is edited), the worst first.
+  const body = document.getElementById("boxes");
+  document.getElementById("box-count").textContent = `(${boxes.length} kept, worst first)`;
+  body.replaceChildren(...boxes.map((b) => el("tr", { class: `box-row${b.box === selected ? " selected" : ""}`, "data-box": b.box, onclick: () => focusBox(b.box), title: `centre ${b.centre.map((v) => v.toFixed(1)).join(", ")} m, size ${b.size.map((v) => v.toFixed(1)).join(" x ")} m` },
+    el("td", { class: "num" }, b.box), el("td", { class: "num" }, fmt(b.p_m, 2)),
+    el("td", { class: "num" }, fmt(b.speed_m_per_frame, 2)), el("td", { class: "num" }, fmt(b.speed_m_s, 1)),
+    el("td", { class: "num" }, fmt(b.yaw_rate_deg_per_frame, 1)), el("td", { class: "num" }, b.n_points),
+    el("td", { class: "num" }, fmt(b.quality)), el("td", { class: "num" }, fmt(b.epe)))));
+  if (!boxes.length) body.append(el("tr", {}, el("td", { colspan: "8", class: "muted" }, "The fit keeps no box: nothing moves.")));
+}
+
 async function loadBoxes(p) {
-  // The kept boxes of the fit on screen, the worst first (GET .../boxes).
   const body = document.getElementById("boxes");
   if (!p.fit_id || !p.fit || p.fit.state !== "ok") {
     body.replaceChildren(el("tr", {}, el("td", { colspan: "8", class: "muted" }, "No fit yet.")));
     document.getElementById("box-count").textContent = "";
     return;
   }
+  if (view) { await pollDraft(true); return; } // the view's fit, edits included
   try {
     const res = await api("GET", `${base}/pairs/${pairId}/boxes`);
-    document.getElementById("box-count").textContent = `(${res.boxes.length} kept, worst first)`;
-    body.replaceChildren(...res.boxes.map((b) => el("tr", { class: "box-row", "data-box": b.box, onclick: () => focusBox(b.box), title: `centre ${b.centre.map((v) => v.toFixed(1)).join(", ")} m, size ${b.size.map((v) => v.toFixed(1)).join(" x ")} m` },
-      el("td", { class: "num" }, b.box), el("td", { class: "num" }, fmt(b.p_m, 2)),
-      el("td", { class: "num" }, fmt(b.speed_m_per_frame, 2)), el("td", { class: "num" }, fmt(b.speed_m_s, 1)),
-      el("td", { class: "num" }, fmt(b.yaw_rate_deg_per_frame, 1)), el("td", { class: "num" }, b.n_points),
-      el("td", { class: "num" }, fmt(b.quality)), el("td", { class: "num" }, fmt(b.epe)))));
-    if (!res.boxes.length) body.append(el("tr", {}, el("td", { colspan: "8", class: "muted" }, "The fit keeps no box: nothing moves.")));
+    showBoxes(res.boxes, null);
   } catch (e) { showError(e.message); }
+}
+
+let draftVersion = null;
+
+async function pollDraft(force = false) {
+  // The fit on screen while it is edited: its box list, live quality and EPE, the edit buttons.
+  if (!view) return;
+  let d;
+  try { d = await api("GET", `/api/viewer/views/${view.view}/draft`); } catch (e) { return; }
+  if (!force && d.version === draftVersion) return;
+  draftVersion = d.version;
+  showDraft(d);
+}
+
+function showDraft(d) {
+  showBoxes(d.boxes, d.selected);
+  const n = d.draft ? d.draft.n_ops : 0;
+  document.body.dataset.edits = String(n);
+  document.getElementById("draft-state").textContent = n
+    ? `${n} unsaved edit${n === 1 ? "" : "s"} of fit #${d.draft.base_fit_id}${d.draft.stale ? ": " + d.draft.stale : ""}.`
+    : "No unsaved edits. Select a box (in the list, or in 3D) and edit it in the 3D view's \"Edit boxes\" panel.";
+  const rows = [["quality", `${fmt(d.quality)} m`], ["outliers", d.outlier_share === null ? "–" : `${fmt(100 * d.outlier_share, 1)} %`]];
+  if (d.epe !== null) rows.push(["EPE", `${fmt(d.epe)} m (every non-ground row)`]);
+  if (d.box) rows.push(["selected", `box ${d.box.box}: ${d.box.kept ? "moving" : "static"}, ${d.box.n_points} rows, motion ${fmt(d.box.motion.dx, 2)}, ${fmt(d.box.motion.dy, 2)} m`]);
+  dl("draft-scores", rows);
+  document.getElementById("save-edits").disabled = !n;
+  document.getElementById("discard-edits").disabled = !n;
+  document.getElementById("undo-edit").disabled = !(d.draft && d.draft.can_undo);
+  document.getElementById("redo-edit").disabled = !(d.draft && d.draft.can_redo);
+}
+
+async function draftAction(method, path, body) {
+  try {
+    const d = await api(method, `/api/viewer/views/${view.view}/${path}`, body);
+    if (d.fit) { // saved: the pair has a new revision
+      showNotice(`Saved edits as fit #${d.fit.id} (revision of #${d.fit.parent_fit_id}).`);
+      render(d.pair);
+    } else { draftVersion = d.version; showDraft(d); }
+  } catch (e) { showError(e.message); }
+}
+
+async function saveEdits() {
+  const reviewer = document.getElementById("reviewer").value.trim();
+  if (!reviewer) { showError("Enter your name as reviewer first: the edits are saved under it."); document.getElementById("reviewer").focus(); return; }
+  localStorage.setItem("sfl-reviewer", reviewer);
+  await draftAction("POST", "draft/save", { author: reviewer });
 }
 
 async function focusBox(box) {
   // Select the row and point the 3D view's camera at the box.
   for (const row of document.querySelectorAll("#boxes tr.box-row")) row.classList.toggle("selected", row.dataset.box === String(box));
-  try { await api("POST", "/api/viewer/focus", { box }); } catch (e) { showError(e.message); }
+  if (!view) return;
+  try {
+    await api("POST", `/api/viewer/views/${view.view}/focus`, { box });
+    showDraft(await api("POST", `/api/viewer/views/${view.view}/select`, { box }));
+  } catch (e) { showError(e.message); }
 }
 
 function render(p) {
@@ -177,13 +237,25 @@ function onKey(e) {
   document.getElementById("next").addEventListener("click", goNext);
   document.getElementById("prev").addEventListener("click", goPrevious);
   document.getElementById("reoptimise").addEventListener("click", reoptimise);
+  document.getElementById("save-edits").addEventListener("click", saveEdits);
+  document.getElementById("discard-edits").addEventListener("click", () => draftAction("DELETE", "draft"));
+  document.getElementById("undo-edit").addEventListener("click", () => draftAction("POST", "draft/undo"));
+  document.getElementById("redo-edit").addEventListener("click", () => draftAction("POST", "draft/redo"));
   document.addEventListener("keydown", onKey);
   try {
     render(await api("GET", `${base}/pairs/${pairId}`));
     const viewer = await api("GET", "/api/viewer");
     if (viewer.running) {
-      await api("POST", `${base}/pairs/${pairId}/view`);
-      document.getElementById("viewer").src = `${location.protocol}//${location.hostname}:${viewer.port}/`;
+      // Open this page's own view of its pair (the token kept in this tab reopens it after a
+      // reload) and point viser's websocket at it: other pages and reviewers keep theirs.
+      view = await api("POST", `${base}/pairs/${pairId}/view`, { view: sessionStorage.getItem(viewKey) });
+      sessionStorage.setItem(viewKey, view.view);
+      document.body.dataset.view = view.view;
+      const host = `${location.hostname}:${viewer.port}`;
+      const ws = `${location.protocol === "https:" ? "wss" : "ws"}://${host}${view.path}`;
+      document.getElementById("viewer").src = `${location.protocol}//${host}/?websocket=${encodeURIComponent(ws)}`;
+      await pollDraft(true);
+      setInterval(() => { if (!document.hidden) pollDraft(); }, 1000);
     } else {
       document.getElementById("viewer").srcdoc = "<p style='font:14px sans-serif;padding:20px'>The 3D viewer is off on this server.</p>";
     }

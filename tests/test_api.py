@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from web_helpers import make_project
+from web_helpers import ViewerTab, make_project
 
 from app.store import Store
 from app.web.main import create_app
@@ -67,7 +67,7 @@ def test_every_api_route_has_a_docstring_and_is_in_the_openapi_schema(client):
 
     routes = [r for router in ROUTERS for r in router.routes] + list(client.app.routes)
     api_routes = [r for r in routes if getattr(r, "path", "").startswith("/api")]
-    assert len(api_routes) == 29
+    assert len(api_routes) == 37
     for route in api_routes:
         assert route.endpoint.__doc__, f"{route.path} has no docstring"
         for method in route.methods - {"HEAD"}:
@@ -180,13 +180,26 @@ def test_out_of_range_sliders_are_refused_naming_the_slider(client, field, value
         assert field in _error(client.post(url, json={field: value}), 422)
 
 
+def _open(client, pair_id: int, token: str | None = None) -> dict:
+    res = client.post(f"/api/projects/demo/pairs/{pair_id}/view", json={"view": token})
+    assert res.status_code == 200, res.text
+    return res.json()
+
+
 def test_preview_and_label_sets(client):
     base = "/api/projects/demo/pairs/1/label-sets"
     calm = client.post(f"{base}/preview", json={"prob_noise": 0.0, "threshold": 0.5}).json()
-    assert calm["n_points"] == 8192 and calm["values"]["threshold"] == 0.5
-    viewer = client.get("/api/viewer").json()
-    assert viewer["pair"]["pair_id"] == 1 and "/pair/preview" in viewer["nodes"]
-    assert viewer["sliders"]["threshold"] == 0.5 and viewer["sliders"]["prob_noise"] == 0.0
+    assert calm["n_points"] == 8192 and calm["values"]["threshold"] == 0.5  # no view: computed, not drawn
+    view = _open(client, 1)
+    with ViewerTab(client.app.state.web.viewer, view["path"]):
+        drawn = client.post(f"{base}/preview", json={"prob_noise": 0.0, "threshold": 0.5, "view": view["view"]}).json()
+        assert drawn["n_points"] == 8192
+        shown = client.get(f"/api/viewer/views/{view['view']}").json()
+        assert shown["pair"]["pair_id"] == 1 and "/pair/preview" in shown["nodes"]
+        assert shown["sliders"]["threshold"] == 0.5 and shown["sliders"]["prob_noise"] == 0.0
+    assert "shows pair 1" in _error(client.post("/api/projects/demo/pairs/2/label-sets/preview",
+                                                json={"view": view["view"]}), 409)
+    _error(client.post(f"{base}/preview", json={"view": "notaview00"}), 404)
     # With J above every P*_M no box is dynamic; at J = 0 every box holding points is.
     none = client.post(f"{base}/preview", json={"threshold": 1.0, "prob_noise": 0.0}).json()
     every = client.post(f"{base}/preview", json={"threshold": 0.0}).json()
@@ -202,26 +215,41 @@ def test_preview_and_label_sets(client):
     assert "labelled pair" in _error(client.post("/api/projects/demo/pairs/3/label-sets/preview", json={}), 422)
 
 
-def test_view_and_display(client):
-    drawn = client.post("/api/projects/demo/pairs/2/view").json()
-    assert {"/pair/source", "/pair/target", "/pair/warped", "/pair/boxes", "/pair/flow", "/pair/preview"} <= set(drawn["nodes"])
-    assert drawn["viewer"]["pair"]["pair_id"] == 2 and drawn["viewer"]["pair"]["has_gt"] is True
-    shown = client.put("/api/viewer/display", json={"point_size": 0.2, "colour_mode": "EPE",
-                                                    "layers": {"flow": False}}).json()
+def test_each_page_gets_its_own_view_and_display(client):
+    a, b = _open(client, 2), _open(client, 1)
+    assert a["view"] != b["view"] and a["path"] == f"/view/demo/2/{a['view']}"
+    assert a["info"]["pair"]["pair_id"] == 2 and a["info"]["pair"]["has_gt"] is True
+    listed = client.get("/api/viewer").json()
+    assert {(v["view"], v["pair_id"]) for v in listed["views"]} >= {(a["view"], 2), (b["view"], 1)}
+    with ViewerTab(client.app.state.web.viewer, a["path"]):
+        nodes = client.get(f"/api/viewer/views/{a['view']}").json()["nodes"]
+        assert {"/pair/source", "/pair/target", "/pair/warped", "/pair/boxes", "/pair/flow", "/pair/preview"} <= set(nodes)
+    url = f"/api/viewer/views/{a['view']}/display"
+    shown = client.put(url, json={"point_size": 0.2, "colour_mode": "EPE", "layers": {"flow": False}}).json()
     assert shown["point_size"] == 0.2 and shown["colour_mode"] == "EPE" and shown["layers"]["flow"] is False
     assert shown["layers"]["source"] is False and shown["layers"]["warped"] is True  # the readable default
     assert shown["static_boxes"] is False
-    assert client.put("/api/viewer/display", json={"static_boxes": True}).json()["static_boxes"] is True
-    _error(client.put("/api/viewer/display", json={"point_size": 5}), 422)
-    _error(client.put("/api/viewer/display", json={"layers": {"nope": True}}), 422)
-    _error(client.put("/api/viewer/display", json={"colour_mode": "rainbow"}), 422)
+    other = client.get(f"/api/viewer/views/{b['view']}").json()["display"]
+    assert other["point_size"] == 0.08 and other["layers"]["flow"] is True  # the other page's view is untouched
+    assert client.put(url, json={"static_boxes": True}).json()["static_boxes"] is True
+    _error(client.put(url, json={"point_size": 5}), 422)
+    _error(client.put(url, json={"layers": {"nope": True}}), 422)
+    _error(client.put(url, json={"colour_mode": "rainbow"}), 422)
     for mode in ("motion", "residual"):
-        assert client.put("/api/viewer/display", json={"colour_mode": mode}).json()["colour_mode"] == mode
-    unlabelled = client.post("/api/projects/demo/pairs/3/view").json()
-    assert set(unlabelled["nodes"]) == {"/pair/source", "/pair/target"}
-    assert client.get("/api/viewer").json()["display"]["colour_mode"] == "layer"  # residual needs a fit
-    assert "ground truth and a fit" in _error(client.put("/api/viewer/display", json={"colour_mode": "EPE"}), 422)
-    assert "labelled pair" in _error(client.put("/api/viewer/display", json={"colour_mode": "motion"}), 422)
+        assert client.put(url, json={"colour_mode": mode}).json()["colour_mode"] == mode
+    # A reload sends its token back: the same view with its display; a token of another pair is not reused.
+    again = _open(client, 2, a["view"])
+    assert again["view"] == a["view"] and again["info"]["display"]["colour_mode"] == "residual"
+    assert _open(client, 3, a["view"])["view"] != a["view"]
+    unlabelled = _open(client, 3)
+    assert unlabelled["info"]["display"]["colour_mode"] == "layer"
+    bare = f"/api/viewer/views/{unlabelled['view']}/display"
+    assert "ground truth and a fit" in _error(client.put(bare, json={"colour_mode": "EPE"}), 422)
+    assert "labelled pair" in _error(client.put(bare, json={"colour_mode": "motion"}), 422)
+    assert "3D view" in _error(client.get("/api/viewer/views/unknownview"), 404)
+    _error(client.get("/api/viewer/views/bad!"), 422)
+    _error(client.post("/api/projects/demo/pairs/2/view", json={"view": "x"}), 422)
+    _error(client.post("/api/projects/demo/pairs/99/view"), 404)
 
 
 def test_reviews_save_at_once_and_the_queue_is_worst_first(client, projects):
@@ -257,15 +285,15 @@ def test_the_box_list_of_a_pair_worst_first(client):
     assert sum(b["n_points"] for b in res["boxes"]) <= pair["fit"]["n_dynamic"]
     assert {"p_m", "speed_m_per_frame", "speed_m_s", "yaw_rate_deg_per_frame", "quality", "centre", "size"} <= set(res["boxes"][0])
     assert "no fit yet" in _error(client.get("/api/projects/demo/pairs/3/boxes"), 409)
-    # Focus a box: the cameras look at its centre from above and behind it.
-    client.post("/api/projects/demo/pairs/1/view")
+    # Focus a box: the view's cameras look at its centre from above and behind it.
+    view = _open(client, 1)["view"]
     first = res["boxes"][0]
-    focus = client.post("/api/viewer/focus", json={"box": first["box"]}).json()
+    focus = client.post(f"/api/viewer/views/{view}/focus", json={"box": first["box"]}).json()
     assert focus["look_at"] == pytest.approx(first["centre"]) and focus["position"][2] > first["centre"][2]
-    assert client.get("/api/viewer").json()["focus"]["box"] == first["box"]
-    assert "is not a box" in _error(client.post("/api/viewer/focus", json={"box": 999}), 422)
-    client.post("/api/projects/demo/pairs/3/view")
-    assert "labelled pair" in _error(client.post("/api/viewer/focus", json={"box": 0}), 422)
+    assert client.get(f"/api/viewer/views/{view}").json()["focus"]["box"] == first["box"]
+    assert "is not a box" in _error(client.post(f"/api/viewer/views/{view}/focus", json={"box": 999}), 422)
+    bare = _open(client, 3)["view"]
+    assert "labelled pair" in _error(client.post(f"/api/viewer/views/{bare}/focus", json={"box": 0}), 422)
     _error(client.get("/api/projects/demo/pairs/99/boxes"), 404)
 
 
@@ -416,14 +444,19 @@ def test_explicit_project_paths_and_settings_from_the_environment(tmp_path, proj
 
 
 def test_reoptimise_streams_to_the_viewer_and_the_gui_button_starts_it(client):
-    client.post("/api/projects/demo/pairs/1/view")
-    job = _wait_job(client, client.post("/api/projects/demo/pairs/1/fits", json={"iterations": 20}).json()["id"])
-    assert job["state"] == "done" and job["live"]["updates"] >= 1
-    viewer = client.get("/api/viewer").json()
-    assert viewer["pair"]["fit_id"] == job["live"]["fit_id"]  # the view shows the new fit afterwards
-    assert {"/pair/boxes", "/pair/warped", "/pair/preview"} <= set(viewer["nodes"])
     web = client.app.state.web
-    web.viewer._reoptimise_clicked()  # the "Re-optimise" button of the 3D view's panel
+    view = _open(client, 1)
+    other = _open(client, 2)
+    with ViewerTab(web.viewer, view["path"]) as tab:
+        job = _wait_job(client, client.post("/api/projects/demo/pairs/1/fits", json={"iterations": 20}).json()["id"])
+        assert job["state"] == "done" and job["live"]["updates"] >= 1
+        shown = client.get(f"/api/viewer/views/{view['view']}").json()
+        assert shown["pair"]["fit_id"] == job["live"]["fit_id"]  # the view shows the new fit afterwards
+        assert {"/pair/boxes", "/pair/warped", "/pair/preview"} <= set(shown["nodes"])
+        assert "done: fit" in tab.tab.opt_md.content
+        assert client.get(f"/api/viewer/views/{other['view']}").json()["fit_id"] == other["info"]["fit_id"]
+        tab.tab.reoptimise_button.value = True  # a click on the "Re-optimise" button of the tab's panel
+        assert "Re-optimising pair 1" in tab.tab.opt_md.content
     started = client.get("/api/projects/demo/jobs").json()["jobs"][0]
     assert started["id"] != job["id"] and started["task"] == "optimise" and started["params"]["pairs"] == [1]
     assert _wait_job(client, started["id"])["state"] == "done"
@@ -480,3 +513,69 @@ def test_serve_helpers_and_a_served_project(tmp_path, projects):
         os.kill(proc.pid, signal.SIGINT)
         out, _ = proc.communicate(timeout=20)
     assert proc.returncode == 0 and "sfl web tool stopped" in out and "Traceback" not in out
+
+
+def test_editing_in_a_view_live_then_saved_as_a_revision(client, projects):
+    web = client.app.state.web
+    view = _open(client, 1)
+    v = f"/api/viewer/views/{view['view']}"
+    before = client.get(f"{v}/draft").json()
+    assert before["draft"] is None and before["fit_id"] == view["info"]["fit_id"] and before["boxes"]
+    box = before["boxes"][0]["box"]
+    with ViewerTab(web.viewer, view["path"]) as tab:
+        sel = client.post(f"{v}/select", json={"box": box}).json()
+        assert sel["selected"] == box and sel["box"]["kept"] is True
+        assert tab.tab.box_number.value == box and "/edit/box" in tab.tab.handles and "/edit/ghost" in tab.tab.handles
+        assert tab.tab.size.value == pytest.approx(tuple(sel["box"]["size"]))
+        # A wrong motion makes the quality worse at once; undo brings it back; redo again.
+        wrong = client.post(f"{v}/draft/ops", json={"ops": [{"op": "set_motion", "box": box, "dx": 1.0, "dy": 0.0,
+                                                             "dyaw": 0.0}]}).json()
+        assert wrong["draft"]["n_ops"] == 1 and wrong["quality"] > before["quality"] + 0.005
+        assert wrong["box"]["motion"]["dx"] == pytest.approx(1.0) and wrong["version"] > before["version"]
+        assert tab.tab.motion.value[0] == pytest.approx(1.0)  # the tab's fields follow
+        warped = tab.tab.handles["/pair/warped"].points.copy()
+        undone = client.post(f"{v}/draft/undo").json()
+        assert undone["quality"] == pytest.approx(before["quality"]) and undone["draft"]["can_redo"]
+        assert not np.allclose(tab.tab.handles["/pair/warped"].points, warped)
+        assert client.post(f"{v}/draft/redo").json()["quality"] == pytest.approx(wrong["quality"])
+        assert "nothing to redo" in _error(client.post(f"{v}/draft/redo"), 422)
+        fitted = client.post(f"{v}/draft/ops", json={"ops": [{"op": "fit_motion", "box": box}]}).json()
+        assert fitted["quality"] < wrong["quality"] and fitted["draft"]["n_ops"] == 2
+        # A box added from a template is selected; bad operations are refused with one error shape.
+        added = client.post(f"{v}/draft/ops", json={"ops": [{"op": "add_box", "template": "pedestrian", "x": 5.0,
+                                                             "y": 5.0}]}).json()
+        assert added["box"]["box"] == added["selected"] and added["box"]["size"] == [0.8, 0.8, 1.8]
+        assert tab.tab.box_number.value == added["selected"]
+        assert "between 0.05" in _error(client.post(f"{v}/draft/ops", json={"ops": [
+            {"op": "set_box", "box": box, "length": -2}]}), 422)
+        assert "names box" in _error(client.post(f"{v}/draft/ops", json={"ops": [{"op": "delete", "box": 999}]}), 422)
+        _error(client.post(f"{v}/draft/ops", json={"ops": []}), 422)
+        assert "is not a box" in _error(client.post(f"{v}/select", json={"box": 999}), 422)
+        # Save: a new edited revision whose parent is the base; the view shows it, no draft left.
+        saved = client.post(f"{v}/draft/save", json={"author": "ann"})
+        assert saved.status_code == 201, saved.text
+        fit = saved.json()["fit"]
+        assert fit["origin"] == "edited" and fit["parent_fit_id"] == before["fit_id"] and fit["author"] == "ann"
+        assert [op["op"] for op in fit["edit_log"]] == ["set_motion", "fit_motion", "add_box"]
+        assert fit["quality"] == pytest.approx(added["quality"], abs=1e-9)  # what was saved is what was seen
+        after = client.get(f"{v}/draft").json()
+        assert after["draft"] is None and after["fit_id"] == fit["id"]
+        assert "no unsaved edits" in _error(client.post(f"{v}/draft/save", json={"author": "ann"}), 422)
+    with Store.open(projects / "demo") as store:
+        assert store.fits.get(before["fit_id"])["id"] == before["fit_id"]  # the earlier revision is kept
+
+
+def test_edits_of_a_pair_relabelled_meanwhile_are_kept_but_not_saved(client):
+    view = _open(client, 1)
+    v = f"/api/viewer/views/{view['view']}"
+    box = client.get(f"{v}/draft").json()["boxes"][0]["box"]
+    client.post(f"{v}/draft/ops", json={"ops": [{"op": "set_static", "box": box}]})
+    other = _open(client, 1)  # a second reviewer edits the same pair and saves first
+    o = f"/api/viewer/views/{other['view']}"
+    client.post(f"{o}/draft/ops", json={"ops": [{"op": "delete", "box": box}]})
+    assert client.post(f"{o}/draft/save", json={"author": "bob"}).status_code == 201
+    mine = client.get(f"{v}/draft").json()
+    assert mine["draft"]["n_ops"] == 1 and "now has fit" in mine["draft"]["stale"]
+    assert "changed since you opened it" in _error(client.post(f"{v}/draft/save", json={"author": "ann"}), 409)
+    discarded = client.delete(f"{v}/draft").json()
+    assert discarded["draft"] is None and discarded["fit_id"] == client.get("/api/projects/demo/pairs/1").json()["fit_id"]

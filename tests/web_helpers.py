@@ -79,3 +79,70 @@ def make_project(projects_dir: Path, name: str = "demo", *, n_pairs: int = 3, la
         for k, pid in enumerate(report.pair_ids[:labelled]):
             record_fit(store, pid, sims[k], noise[k % len(noise)])
     return root
+
+
+class ViewerTab:
+    """A browser tab of the 3D viewer without a browser: a real websocket client of the viser
+    server at ``path`` (a view's ``/view/PROJECT/PAIR/TOKEN``, or ``/``), which says it is ready
+    as the viser page does (its first camera message) and reads whatever the server sends.
+
+    Use as a context manager; :attr:`tab` is the server's :class:`~app.web.viewer.Tab` of this
+    client once it has connected (None for a tab without a view)."""
+
+    def __init__(self, viewer, path: str = "/", timeout: float = 10.0) -> None:
+        self.viewer, self.path, self.timeout = viewer, path, timeout
+        self.received = 0
+        self.ws = None
+
+    def __enter__(self) -> "ViewerTab":
+        import threading
+        import time
+
+        import msgspec
+        import viser
+        from websockets.sync.client import connect
+
+        before = set(self.viewer.server.get_clients())
+        self.ws = connect(f"ws://127.0.0.1:{self.viewer.port}{self.path}", subprotocols=[f"viser-v{viser.__version__}"],
+                          max_size=None)
+        self.ws.send(msgspec.msgpack.encode({
+            "type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [-18.0, -18.0, 22.0], "fov": 1.0,
+            "near": 0.01, "far": 1000.0, "image_height": 480, "image_width": 640, "look_at": [8.0, 0.0, 0.0],
+            "up_direction": [0.0, 0.0, 1.0]}))
+        threading.Thread(target=self._read, daemon=True).start()
+        t0 = time.monotonic()
+        while True:
+            new = set(self.viewer.server.get_clients()) - before
+            if new:
+                self.client_id = new.pop()
+                if self.path == "/" or self.client_id in self.viewer._tab_view and self.tab is not None:
+                    break
+            if time.monotonic() - t0 > self.timeout:
+                raise AssertionError(f"the viewer did not take the tab at {self.path} in time")
+            time.sleep(0.01)
+        return self
+
+    def _read(self) -> None:
+        try:
+            while True:
+                self.ws.recv()
+                self.received += 1
+        except Exception:
+            return
+
+    @property
+    def tab(self):
+        view = self.viewer._tab_view.get(self.client_id)
+        return None if view is None else view.tabs.get(self.client_id)
+
+    @property
+    def client(self):
+        return self.viewer.server.get_clients().get(self.client_id)
+
+    def __exit__(self, *exc) -> None:
+        import time
+
+        self.ws.close()
+        t0 = time.monotonic()
+        while self.client_id in self.viewer.server.get_clients() and time.monotonic() - t0 < 5.0:
+            time.sleep(0.01)

@@ -192,7 +192,7 @@ class WebJobs:
 
     def start_optimise(self, project: str, pair_id: int, *, preset: str | None = None,
                        iterations: int | None = None, stream: bool = True) -> dict:
-        """Start re-optimising one pair, streamed to the viewer when it shows that pair; its job row."""
+        """Start re-optimising one pair, streamed to every open 3D view of that pair; its job row."""
         with self.state.open_store(project) as store:
             row = store.pairs.get(pair_id)
             if row["status"] == "labelling":
@@ -203,8 +203,8 @@ class WebJobs:
         def body(run: _Run) -> None:
             with Store.open(run.root) as store:
                 session = None
-                if stream and viewer is not None and viewer.shows(project, pair_id):
-                    session = viewer.live_session(total_iterations=total)
+                if stream and viewer is not None:
+                    session = viewer.live_session(project, pair_id, total_iterations=total)
                 last_beat = [0.0]
                 run.live.update(iteration=0, iterations=total, loss=None, updates_per_s=0.0)
 
@@ -240,11 +240,7 @@ class WebJobs:
                         run.live["updates_per_s"] = session.rate()
                         run.live["updates"] = len(session.draws)
                         session.close(message)
-                if viewer is not None and viewer.shows(project, pair_id):
-                    from .viewer import load_pair_scene
-
-                    viewer.show_pair(load_pair_scene(store, pair_id))
-                    viewer.end_live(message)
+                self.state.refresh_views(project, pair_id, message=message)
 
         return self._spawn(project, "optimise", "label", body, pair_id=pair_id)
 

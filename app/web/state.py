@@ -8,6 +8,7 @@ name, then ``settings.projects_dir/NAME``. A name is checked before it touches t
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -83,8 +84,10 @@ class WebState:
             self.viewer = Viewer(host=s.host, port=s.viser_port, max_points=s.max_cloud_points,
                                  flow_vectors=s.flow_vectors, preview_points=s.preview_points,
                                  live_rate_hz=s.live_rate_hz)
-            self.viewer.start()
+            threading.Thread(target=_warm_imports, name="sfl-warm-imports", daemon=True).start()
+            self.viewer.loader = self.load_pair_scene
             self.viewer.on_reoptimise = self.jobs.reoptimise_from_viewer
+            self.viewer.start()
 
     def stop(self) -> None:
         """Cancel this server's running jobs, wait briefly for them, and stop the viewer."""
@@ -97,8 +100,33 @@ class WebState:
         """A new store on project ``project`` (the caller closes it)."""
         return Store.open(self.projects.path(project))
 
+    def load_pair_scene(self, project: str, pair_id: int):
+        """Pair ``pair_id`` of ``project`` with its current fit, as the 3D view draws it."""
+        from .viewer import load_pair_scene
+
+        with self.open_store(project) as store:
+            return load_pair_scene(store, pair_id)
+
+    def refresh_views(self, project: str, pair_id: int, *, message: str | None = None) -> None:
+        """Redraw the open 3D views of a pair whose fit changed (nothing when the viewer is off)."""
+        if self.viewer is not None:
+            self.viewer.refresh_pair(project, pair_id, message=message)
+
     def need_viewer(self) -> "Viewer":
         """The running viewer, or :class:`ViewerOff`."""
         if self.viewer is None:
             raise ViewerOff("the 3D viewer is not running (the server was started with the viewer off)")
         return self.viewer
+
+
+def _warm_imports() -> None:
+    """Import what the first edit of a fit needs (open3d's normals, scipy's KD-tree) in the
+    background, so a reviewer's first "Fit motion" does not wait a second for them."""
+    try:
+        import scipy.spatial  # noqa: F401
+
+        import sfl_core.preprocess.normals  # noqa: F401
+        from sfl_core.labeller import edit, movers  # noqa: F401
+        import open3d  # noqa: F401
+    except Exception:  # a missing optional piece shows up, with its message, where it is used
+        pass

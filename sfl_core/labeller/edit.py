@@ -49,6 +49,8 @@ BOX_TEMPLATES: dict[str, tuple[float, float, float]] = {
 MAX_BOX_SIZE = 30.0
 """The longest side (m) an edited or added box may have."""
 _BOX_KEYS = ("x", "y", "z", "length", "width", "height", "yaw")
+FIT_ROWS = 3000
+"""Most of a box's rows ``fit_motion`` registers (an even sample of them beyond that)."""
 
 
 def _box(op: dict, n_boxes: int) -> int:
@@ -104,8 +106,10 @@ def _fit_motion(fit, boxes, pts, rows, k, box_T, target, reach: float = 3.0) -> 
     index = NNIndex(near)
     normals = estimate_normals(near.astype(np.float32), knn=12).astype(np.float64)
     current = box_motion(fit.ego_T, box, box_T[k])
-    reg = _register(pts[rows].astype(np.float64), box, fit.ego_T, index, normals, current[1:], current,
-                    MoversConfig(), np.random.default_rng(0))
+    src = pts[rows].astype(np.float64)
+    if len(src) > FIT_ROWS:  # a big object's motion is as well determined by an even sample of its rows
+        src = src[np.linspace(0, len(src) - 1, FIT_ROWS).astype(np.int64)]
+    reg = _register(src, box, fit.ego_T, index, normals, current[1:], current, MoversConfig(), np.random.default_rng(0))
     if reg is None:  # the ego motion explains the rows already: keep what the reviewer set
         return box_T[k]
     best = reg.best

@@ -11,7 +11,7 @@ from app.errors import ConflictError
 
 from .deps import StateDep, StoreDep
 from .errors import ERROR_RESPONSES
-from .schemas import LabelSetPublic, PreviewResult, Sliders
+from .schemas import LabelSetPublic, PreviewRequest, PreviewResult, Sliders
 
 router = APIRouter(prefix="/api/projects/{project}", tags=["label sets"], responses=ERROR_RESPONSES)
 
@@ -19,15 +19,21 @@ PairId = Annotated[int, Path(ge=1, le=2**62)]
 
 
 @router.post("/pairs/{pair_id}/label-sets/preview", response_model=PreviewResult)
-def preview_label_set(store: StoreDep, state: StateDep, project: str, pair_id: PairId, body: Sliders) -> dict:
-    """Move the view's sliders to these values and draw the augmented label (opens the pair in
-    the 3D view first when another one is shown). Values outside the sliders' ranges get 422."""
-    viewer = state.need_viewer()
-    if not viewer.shows(project, pair_id):
-        from app.web.viewer import load_pair_scene
+def preview_label_set(state: StateDep, project: str, pair_id: PairId, body: PreviewRequest) -> dict:
+    """The augmented label of these slider values: its stats. With ``view`` (a view of this pair),
+    that view's sliders move and it draws the label; without, nothing is drawn. Values outside the
+    sliders' ranges get 422; a view of another pair 409."""
+    values = body.model_dump(exclude={"view"})
+    if body.view is None:
+        from app.web.viewer import View
 
-        viewer.show_pair(load_pair_scene(store, pair_id))
-    return viewer.preview(body.model_dump())
+        view = View(state.need_viewer(), "preview", project, pair_id)  # a view no tab draws
+        view.show(state.load_pair_scene(project, pair_id))
+        return view.preview(values)
+    view = state.need_viewer().view(body.view)
+    if not view.shows(project, pair_id):
+        raise ConflictError(f"view {body.view} shows pair {view.pair_id} of {view.project}, not pair {pair_id}")
+    return view.preview(values)
 
 
 @router.post("/pairs/{pair_id}/label-sets", status_code=201, response_model=LabelSetPublic)

@@ -3,6 +3,7 @@ queue, and opening a pair in the 3D view."""
 
 from __future__ import annotations
 
+import time
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Path, Query
@@ -11,7 +12,7 @@ from app.store import SORT_KEYS, PairFilter
 
 from .deps import StateDep, StoreDep
 from .errors import ERROR_RESPONSES
-from .schemas import FitEdit, NextPair, PairPage
+from .schemas import FitEdit, NextPair, OpenView, PairPage
 
 router = APIRouter(prefix="/api/projects/{project}/pairs", tags=["pairs"], responses=ERROR_RESPONSES)
 
@@ -57,14 +58,17 @@ def read_pair(store: StoreDep, pair_id: PairId) -> dict:
 
 
 @router.post("/{pair_id}/view")
-def view_pair(store: StoreDep, state: StateDep, pair_id: PairId) -> dict:
-    """Show the pair in the 3D view (every browser tab on the viewer follows): ``{"nodes",
-    "seconds", "preview", "viewer"}``."""
-    from app.web.viewer import load_pair_scene
-
+def view_pair(state: StateDep, project: str, pair_id: PairId, body: OpenView | None = None) -> dict:
+    """Open this pair in a 3D view of its own (a review page's: other pages keep theirs):
+    ``{"view", "path", "nodes", "seconds", "preview", "info"}``. The page points viser's
+    websocket at ``path``; sending back the ``view`` token of an earlier load of the same pair
+    reopens that view with its display settings."""
     viewer = state.need_viewer()
-    drawn = viewer.show_pair(load_pair_scene(store, pair_id))
-    return {**drawn, "viewer": viewer.info()}
+    t0 = time.perf_counter()
+    scene = state.load_pair_scene(project, pair_id)
+    view = viewer.open_view(project, pair_id, scene=scene, token=None if body is None else body.view)
+    return {"view": view.token, "path": view.path, "nodes": view.node_names(),
+            "seconds": time.perf_counter() - t0, "preview": view.last_preview, "info": view.info()}
 
 
 @router.get("/{pair_id}/boxes")
@@ -85,7 +89,7 @@ def read_pair_boxes(store: StoreDep, pair_id: PairId) -> dict:
 
 
 @router.post("/{pair_id}/edits", status_code=201)
-def create_edit(store: StoreDep, pair_id: PairId, body: FitEdit) -> dict:
+def create_edit(store: StoreDep, state: StateDep, project: str, pair_id: PairId, body: FitEdit) -> dict:
     """Save a reviewer's corrections of the current fit as a new revision (origin ``edited``, the
     base as its parent, the operations as its edit log; flow, quality and metrics recomputed):
     ``{"fit", "pair"}``. 409 when ``base_fit_id`` is not the current fit any more; 422 for a bad
@@ -93,4 +97,5 @@ def create_edit(store: StoreDep, pair_id: PairId, body: FitEdit) -> dict:
     from app.editing import edit_pair
 
     fit = edit_pair(store, pair_id, base_fit_id=body.base_fit_id, ops=body.ops, author=body.author)
+    state.refresh_views(project, pair_id)
     return {"fit": fit, "pair": store.pairs.get(pair_id)}

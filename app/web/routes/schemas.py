@@ -199,8 +199,47 @@ class FitEdit(BaseModel):
     author: str = Field(..., min_length=1, max_length=100)
     ops: list[dict[str, Any]] = Field(..., min_length=1, max_length=1000, description=(
         "operations in order: {op: set_motion, box, dx, dy, dyaw} (per frame, relative to the ego motion), "
+        "{op: set_box, box, x, y, z, length, width, height, yaw} (any subset, source frame), "
+        "{op: add_box, template: pedestrian|cyclist|car|truck, x, y, [z, yaw, length, width, height]}, "
         "{op: set_static, box}, {op: set_dynamic, box}, {op: delete, box}, {op: fit_motion, box} (re-fit its motion "
         "to the target with the box held)"))
+
+
+class OpenView(BaseModel):
+    """Which 3D view a review page opens: the token it kept from an earlier load of the same pair
+    (a reload keeps that view's display), or none for a new view."""
+
+    model_config = ConfigDict(extra="forbid")
+    view: str | None = Field(None, pattern=r"^[A-Za-z0-9_-]{8,64}$", description="token of the page's earlier view")
+
+
+class PreviewRequest(Sliders):
+    """Slider values to preview, and optionally the 3D view (of this pair) that draws them."""
+
+    view: str | None = Field(None, pattern=r"^[A-Za-z0-9_-]{8,64}$",
+                             description="token of a view of this pair; without one nothing is drawn")
+
+
+class DraftOps(BaseModel):
+    """Edit operations to apply to a view's fit on screen, one undo step each (the operations of
+    ``POST .../pairs/{id}/edits``)."""
+
+    model_config = ConfigDict(extra="forbid")
+    ops: list[dict[str, Any]] = Field(..., min_length=1, max_length=100, description="operations in order")
+
+
+class SelectBox(BaseModel):
+    """Which box of the fit on screen the view's edit handles act on (null: none)."""
+
+    model_config = ConfigDict(extra="forbid")
+    box: int | None = Field(..., ge=0, le=100_000, description="index into the fit's boxes, or null")
+
+
+class DraftSave(BaseModel):
+    """Who saves a view's edits as a new revision."""
+
+    model_config = ConfigDict(extra="forbid")
+    author: str = Field(..., min_length=1, max_length=100)
 
 
 class FocusBox(BaseModel):

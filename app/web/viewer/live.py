@@ -11,25 +11,27 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 if TYPE_CHECKING:
-    from .gui import Viewer
+    from .server import Viewer
 
 log = logging.getLogger("sfl.web")
 
 
 class Debouncer:
-    """Calls ``fn`` in its own thread once ``delay`` seconds have passed without a new trigger."""
+    """Runs a keyed call in its own thread once ``delay`` seconds have passed without a new trigger
+    of the same key (one thread for every view's slider preview)."""
 
-    def __init__(self, delay: float, fn: Callable[[], None]) -> None:
-        self.delay, self.fn = delay, fn
+    def __init__(self, delay: float) -> None:
+        self.delay = delay
         self._cond = threading.Condition()
-        self._due: float | None = None
+        self._due: dict[str, tuple[float, Callable[[], None]]] = {}
         self._stopped = False
         self._thread = threading.Thread(target=self._loop, name="sfl-viewer-debounce", daemon=True)
         self._thread.start()
 
-    def trigger(self) -> None:
+    def trigger(self, key: str, fn: Callable[[], None]) -> None:
+        """Call ``fn`` once key ``key`` has been quiet for the delay (a later trigger replaces it)."""
         with self._cond:
-            self._due = time.monotonic() + self.delay
+            self._due[key] = (time.monotonic() + self.delay, fn)
             self._cond.notify()
 
     def stop(self) -> None:
@@ -41,23 +43,30 @@ class Debouncer:
     def _loop(self) -> None:
         while True:
             with self._cond:
-                while not self._stopped and (self._due is None or self._due > time.monotonic()):
-                    self._cond.wait(None if self._due is None else max(0.0, self._due - time.monotonic()))
+                while not self._stopped:
+                    now = time.monotonic()
+                    ready = [k for k, (due, _) in self._due.items() if due <= now]
+                    if ready:
+                        break
+                    first = min((due for due, _ in self._due.values()), default=None)
+                    self._cond.wait(None if first is None else max(0.0, first - now))
                 if self._stopped:
                     return
-                self._due = None
-            try:
-                self.fn()
-            except Exception:  # a failed redraw must not stop later ones
-                log.exception("viewer preview failed")
+                calls = [self._due.pop(k)[1] for k in ready]
+            for fn in calls:
+                try:
+                    fn()
+                except Exception:  # a failed redraw must not stop later ones
+                    log.exception("viewer preview failed")
 
 
 class LiveSession:
-    """Streams an optimisation to the viewer: :meth:`push` takes every optimiser step (cheap, in
-    the optimiser's thread); a drawing thread sends the latest one at most ``rate_hz`` times a
-    second (boxes, P_M colours, warped sample, loss curve, progress)."""
+    """Streams an optimisation of pair ``pair`` (project, pair id) to every view of that pair:
+    :meth:`push` takes every optimiser step (cheap, in the optimiser's thread); a drawing thread
+    sends the latest one at most ``rate_hz`` times a second (boxes, P_M colours, warped sample,
+    loss curve, progress). A view opened while the optimisation runs joins the stream."""
 
-    def __init__(self, viewer: "Viewer", rate_hz: float, total: int | None, pair: tuple[str, int] | None = None) -> None:
+    def __init__(self, viewer: "Viewer", rate_hz: float, total: int | None, pair: tuple[str, int]) -> None:
         self.viewer = viewer
         self.pair = pair
         self.period = 1.0 / rate_hz
@@ -90,8 +99,8 @@ class LiveSession:
             self._closed = True
             self._cond.notify()
         self._thread.join(timeout=5.0)
-        if self.pair is None or self.viewer.shows(*self.pair):
-            self.viewer.end_live(message)
+        for view in self.viewer.views_of(*self.pair):
+            view.end_live(message)
 
     def _loop(self) -> None:
         last = 0.0
@@ -108,8 +117,8 @@ class LiveSession:
                 step, self._latest = self._latest, None
                 its, losses = np.array(self.iterations), np.array(self.losses)
             try:
-                if self.pair is None or self.viewer.shows(*self.pair):
-                    self.viewer._draw_live(step, its, losses, self.total)
+                for view in self.viewer.views_of(*self.pair):
+                    view.draw_live(step, its, losses, self.total)
             except Exception:
                 log.exception("live view update failed")
             last = time.monotonic()

@@ -1,7 +1,7 @@
 """What the 3D view draws, as arrays: colour scales, box wireframes, flow vectors, the legend, and
 :class:`PairScene` (one pair with its current fit, read from the store by :func:`load_pair_scene`).
 
-Pure numpy; nothing here talks to viser (see :mod:`app.web.viewer.gui`).
+Pure numpy; nothing here talks to viser (see :mod:`app.web.viewer.tab`).
 """
 
 from __future__ import annotations
@@ -166,6 +166,8 @@ class PairScene:
     ground1: (N,) bool fitted ground of the source, or None.
     gt_flow: (N,3) float32 ground-truth flow (frame 1 -> frame 2 positions), or None.
     dt: seconds between the two scans when the pair knows them, else None.
+    tracker: a :class:`~sfl_core.quality.QualityTracker` of the pair while it is edited (the
+    residual colours then reuse its distances), or None.
     """
 
     project: str
@@ -178,6 +180,7 @@ class PairScene:
     ground1: np.ndarray | None = None
     gt_flow: np.ndarray | None = None
     dt: float | None = None
+    tracker: Any = None
 
     @cached_property
     def motion_speed(self) -> np.ndarray | None:
@@ -197,6 +200,8 @@ class PairScene:
         None without a fit."""
         if self.fit is None:
             return None
+        if self.tracker is not None:  # an edited fit: only the rows an edit moved are queried again
+            return np.minimum(self.tracker.distances(self.fit), RESIDUAL_CAP).astype(np.float32)
         from sfl_core.quality import target_distance
 
         warped = self.pc1.astype(np.float64) + self.fit.flow.astype(np.float64)
