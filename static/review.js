@@ -137,6 +137,19 @@ async function saveEdits() {
   await draftAction("POST", "draft/save", { author: reviewer });
 }
 
+async function loadRevisions(p) {
+  // Every fit of the pair, newest first: * the current one, A the one a reviewer accepted.
+  try {
+    const { fits } = await api("GET", `${base}/pairs/${pairId}/fits`);
+    const accepted = p.review && p.review.decision === "accept" ? p.review.fit_id : null;
+    document.getElementById("revisions").replaceChildren(...fits.map((f) => el("tr", { "data-fit": f.id, class: f.id === p.fit_id ? "selected" : "" },
+      el("td", { class: "num" }, `${f.id}${f.id === p.fit_id ? " *" : ""}${f.id === accepted ? " A" : ""}`),
+      el("td", {}, `${f.origin || "auto"}${f.state === "ok" ? "" : ` (${f.state})`}`), el("td", {}, f.author || ""),
+      el("td", { class: "num" }, f.parent_fit_id ?? ""), el("td", { class: "num" }, fmt(f.quality)),
+      el("td", { class: "num" }, fmt(f.epe3d)), el("td", {}, (f.finished_at || f.started_at || "").replace("T", " ").slice(0, 19)))));
+  } catch (e) { showError(e.message); }
+}
+
 async function focusBox(box) {
   // Select the row and point the 3D view's camera at the box.
   for (const row of document.querySelectorAll("#boxes tr.box-row")) row.classList.toggle("selected", row.dataset.box === String(box));
@@ -186,6 +199,7 @@ function render(p) {
   document.getElementById("last-review").textContent = r
     ? `last decision: ${r.decision} by ${r.reviewer} at ${r.created_at.replace("T", " ").slice(0, 19)}${r.note ? " · " + r.note : ""}` : "not reviewed yet";
   loadBoxes(p);
+  loadRevisions(p);
   document.getElementById("accept").disabled = !p.fit_id || p.status === "labelling";
   document.getElementById("reject").disabled = p.status === "labelling";
 }

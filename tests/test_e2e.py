@@ -374,6 +374,11 @@ def test_a_missed_mover_is_added_in_the_browser_fitted_accepted_and_exported(bro
     page.click("#accept")
     _until(lambda: page.evaluate("document.body.dataset.decision") == "accept",
            lambda: f"not accepted: {page.locator('#error').inner_text()!r}")
+    # The pair's history on the page: the automatic fit and the two edited revisions, the last accepted.
+    page.wait_for_function("document.querySelectorAll('#revisions tr').length >= 3 && "
+                           "document.querySelector('#revisions tr').textContent.includes(' A')")
+    history = page.locator("#revisions").inner_text()
+    assert history.count("edited") == 2 and "auto" in history and "editor" in history, history
     # Export the accepted pair with no augmentation and every row; compare with the truth.
     job = page.evaluate("fetch('/api/projects/demo/exports', {method: 'POST', headers: {'content-type': 'application/json'},"
                         " body: JSON.stringify({name: 'edited', augment: 'none', points: 'all'})}).then(r => r.json())")

@@ -135,3 +135,23 @@ def test_a_box_added_around_a_missed_mover_and_fitted_moves_it(sim):
     assert (added.point_box[rows] == new).mean() > 0.9
     fitted = edit_fit(added, pair.pc1, [{"op": "fit_motion", "box": new}], target=pair.pc2)
     assert _epe(fitted, pair, fitted.point_box == new) < 0.05 and _epe(fitted, pair, rows) < 0.1
+
+
+def test_refit_around_finds_a_missed_mover_and_holds_the_reviewers_boxes():
+    sim = simulate_pair("benchmark", seed=4)
+    pair, fit = sim.pair, oracle_fit(sim)
+    # A mover the labels miss (its box deleted), and a box nearby whose motion the reviewer typed.
+    lost = int(np.argmin(np.hypot(*(fit.boxes[:, :2] - [17.7, -3.8]).T)))
+    rows = fit.point_box == lost
+    other = int(next(k for k in np.flatnonzero(fit.kept) if k != lost and np.hypot(*(fit.boxes[k, :2] - fit.boxes[lost, :2])) < 12))
+    typed = {"op": "set_motion", "box": other, "dx": 0.3, "dy": 0.1, "dyaw": 0.0}
+    missed = edit_fit(fit, pair.pc1, [{"op": "delete", "box": lost}, typed])
+    assert _epe(missed, pair, rows) > 0.5 and missed.info["user_boxes"] == sorted({lost, other})
+    found = edit_fit(missed, pair.pc1, [{"op": "refit_around", "box": lost, "radius": 12.0}], target=pair.pc2)
+    assert len(found.boxes) > len(fit.boxes) and _epe(found, pair, rows) < 0.05
+    np.testing.assert_array_equal(found.box_T[other], missed.box_T[other])  # the reviewer's box held
+    assert np.array_equal(found.point_box == other, missed.point_box == other)
+    with pytest.raises(ValueError, match="1 to 30 m"):
+        edit_fit(missed, pair.pc1, [{"op": "refit_around", "box": lost, "radius": 100.0}], target=pair.pc2)
+    with pytest.raises(ValueError, match="needs the target scan"):
+        edit_fit(missed, pair.pc1, [{"op": "refit_around", "box": lost}])

@@ -444,6 +444,9 @@ def test_editing_from_a_tab_gui_fields_handles_and_buttons(viewer, scene):
         assert view.draft.summary()["n_ops"] == n - 1 and view.scene.fit.boxes[k, 0] == pytest.approx(b[0])
         t.tab.redo_button.value = True
         assert view.draft.summary()["n_ops"] == n
+        t.tab.refit_button.value = True  # the movers pass around the box, the edited box held
+        assert view.draft.ops[-1] == {"op": "refit_around", "box": k, "radius": 8.0}
+        assert view.scene.fit.boxes[k, 0] == pytest.approx(b[0] + 0.5)
         # A new box from the template, placed where a click meets the ground; then static; then discarded.
         t.tab.template.value = "car"
         t.tab._add_box((float(b[0]) + 15.0, float(b[1])))

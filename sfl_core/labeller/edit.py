@@ -25,6 +25,12 @@ a box added by ``add_box`` gets the next index):
   point-to-plane ICP over a planar motion (the movers pass's registration: from its current
   motion, from no motion and from a coarse grid); the box (position, size) is the reviewer's.
   Needs the target scan.
+- ``{"op": "refit_around", "box": k, "radius": m}`` (radius optional, :data:`REFIT_RADIUS`): the
+  labeller's movers pass run again within ``radius`` of the box (x-y), every box an edit named or
+  added held as the reviewer left it (:mod:`sfl_core.labeller.refit`): movers it missed there are
+  added, automatic boxes there may be replaced. Needs the target scan.
+
+Every box an operation names or adds is listed in the result's ``info["user_boxes"]``.
 
 Operations apply in order; the rows an edit touched (those that changed box, or whose box's motion
 changed) then get their flow recomputed as the labeller computes it, and every other row keeps
@@ -41,7 +47,10 @@ from ..ops.boxes import points_in_boxes
 from .fit import MotionFit
 from .flow import box_motion, box_transforms, rigid_flow
 
-EDIT_OPS: tuple[str, ...] = ("set_motion", "set_box", "add_box", "set_static", "set_dynamic", "delete", "fit_motion")
+EDIT_OPS: tuple[str, ...] = ("set_motion", "set_box", "add_box", "set_static", "set_dynamic", "delete", "fit_motion",
+                             "refit_around")
+REFIT_RADIUS = 8.0
+"""Radius (m) ``refit_around`` searches when the operation does not say."""
 BOX_TEMPLATES: dict[str, tuple[float, float, float]] = {
     "pedestrian": (0.8, 0.8, 1.8), "cyclist": (1.9, 0.8, 1.7), "car": (4.6, 1.9, 1.6), "truck": (8.0, 2.6, 3.4),
 }
@@ -141,6 +150,7 @@ def edit_fit(fit: MotionFit, points: np.ndarray, ops: list[dict], *, target: np.
         point_box[inside & finite & ~ground & (point_box < 0)] = k
         kept[k] = True
 
+    user_boxes = set(int(b) for b in fit.info.get("user_boxes", []))
     for op in ops:
         if not isinstance(op, dict) or op.get("op") not in EDIT_OPS:
             raise ValueError(f"unknown edit {op!r}; operations are {', '.join(EDIT_OPS)}")
@@ -163,8 +173,10 @@ def edit_fit(fit: MotionFit, points: np.ndarray, ops: list[dict], *, target: np.
             prob = np.append(prob, 1.0)
             kept = np.append(kept, False)
             move_rows(len(boxes) - 1)
+            user_boxes.add(len(boxes) - 1)
             continue
         k = _box(op, len(boxes))
+        user_boxes.add(k)
         if op["op"] == "set_motion":
             motion = np.array([[_number(op, "dyaw"), _number(op, "dx"), _number(op, "dy")]])
             box_T[k] = box_transforms(fit.ego_T, boxes[k:k + 1], motion)[0]
@@ -191,6 +203,15 @@ def edit_fit(fit: MotionFit, points: np.ndarray, ops: list[dict], *, target: np.
             if not kept[k]:
                 move_rows(k)
             box_T[k] = _fit_motion(fit, boxes, pts, point_box == k, k, box_T, target)
+        elif op["op"] == "refit_around":
+            from .refit import refit_region
+
+            if target is None:
+                raise ValueError(f"edit {op!r} needs the target scan")
+            radius = _number(op, "radius") if "radius" in op else REFIT_RADIUS
+            r = refit_region(pts, ground, target, fit.ego_T, boxes, box_T, kept, prob, point_box,
+                             centre=boxes[k, :3], radius=radius, held=set(user_boxes))
+            boxes, box_T, kept, prob, point_box = r.boxes, r.box_T.copy(), r.kept.copy(), r.motion_prob.copy(), r.point_box.copy()
         else:  # set_static, delete
             point_box[point_box == k] = -1
             kept[k] = False
@@ -205,7 +226,8 @@ def edit_fit(fit: MotionFit, points: np.ndarray, ops: list[dict], *, target: np.
     flow = fit.flow.copy()
     if touched.any():
         flow[touched] = rigid_flow(pts, finite & touched, fit.ego_T, box_T, point_box)[touched]
-    info = dict(fit.info, edits=list(fit.info.get("edits", [])) + [dict(op) for op in ops])
+    info = dict(fit.info, edits=list(fit.info.get("edits", [])) + [dict(op) for op in ops],
+                user_boxes=sorted(user_boxes))
     K = len(boxes)
     return MotionFit(
         ego_T=fit.ego_T, boxes=boxes, box_T=box_T, motion_prob=prob, kept=kept,

@@ -202,7 +202,8 @@ class FitEdit(BaseModel):
         "{op: set_box, box, x, y, z, length, width, height, yaw} (any subset, source frame), "
         "{op: add_box, template: pedestrian|cyclist|car|truck, x, y, [z, yaw, length, width, height]}, "
         "{op: set_static, box}, {op: set_dynamic, box}, {op: delete, box}, {op: fit_motion, box} (re-fit its motion "
-        "to the target with the box held)"))
+        "to the target with the box held), {op: refit_around, box, [radius]} (the movers pass again around the box, "
+        "the reviewer's boxes held)"))
 
 
 class OpenView(BaseModel):

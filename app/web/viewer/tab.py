@@ -174,6 +174,9 @@ class Tab:
                                           hint="Relative to the ego motion; or drag the box's ghost in the target.")
             self.turn = gui.add_number("Turn (deg/frame)", initial_value=0.0, step=0.1)
             self.fit_button = gui.add_button("Fit motion", hint="Re-fit the box's motion to the target, the box held.")
+            self.refit_radius = gui.add_number("Re-fit radius (m)", initial_value=8.0, min=1.0, max=30.0, step=0.5)
+            self.refit_button = gui.add_button("Re-fit around", hint="Search the region around the box for movers "
+                                               "again, the boxes you edited held.")
             self.dynamic_button = gui.add_button("Dynamic")
             self.static_button = gui.add_button("Static")
             self.delete_button = gui.add_button("Delete", color="red")
@@ -197,6 +200,8 @@ class Tab:
         self.motion.on_update(lambda e: self._from_gui(lambda: self._edit_selected(self._motion_op)))
         self.turn.on_update(lambda e: self._from_gui(lambda: self._edit_selected(self._motion_op)))
         self.fit_button.on_click(lambda e: self._edit_selected(lambda k: {"op": "fit_motion", "box": k}))
+        self.refit_button.on_click(lambda e: self._edit_selected(
+            lambda k: {"op": "refit_around", "box": k, "radius": float(self.refit_radius.value)}))
         self.dynamic_button.on_click(lambda e: self._edit_selected(lambda k: {"op": "set_dynamic", "box": k}))
         self.static_button.on_click(lambda e: self._edit_selected(lambda k: {"op": "set_static", "box": k}))
         self.delete_button.on_click(lambda e: self._edit_selected(lambda k: {"op": "delete", "box": k}))
