@@ -8,7 +8,8 @@ review page's load with 60 boxes, and two reviewers on two pairs.
    live quality over all rows, box list, message build) is printed beside it.
 2. ``fit_motion`` on every moving box of that pair (the reviewer's box held; robust point-to-plane
    ICP against the full target), with the EPE of the box's rows before (its motion typed 0.4 m
-   wrong) and after.
+   wrong) and after. ``--preset av2``: the same on the real Argoverse 2 pair of ``../shared/data``
+   with the labeller's own fit (its box EPE then measures the labels, not only the edit).
 3. With Debian's chromium and Playwright: a project whose pair has 60 kept boxes; the review page
    from navigation to the filled box list, and to the 3D panel showing the pair (5 loads); then
    two browser contexts on two pairs, checking each 3D view shows its own pair.
@@ -41,11 +42,36 @@ def _stats(xs) -> str:
     return f"median {statistics.median(xs):.0f} ms, p95 {np.percentile(xs, 95):.0f} ms, max {xs.max():.0f} ms"
 
 
+def av2_scene():
+    """The Argoverse 2 pair of ``../shared/data`` with the labeller's own fit (preset
+    ``argoverse2``), as a view shows it; None when the data is absent."""
+    from real_pairs import DATA
+
+    from app.web.viewer import PairScene
+    from sfl_core.io import load_pair
+    from sfl_core.labeller.config import resolve_labeller_config
+    from sfl_core.pipeline import estimate
+
+    folder = DATA / "av2-api" / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
+    if not folder.is_dir():
+        return None
+    pair = load_pair(folder)
+    fit = estimate(pair, resolve_labeller_config("argoverse2"))
+    return PairScene(project="bench", pair_id=1, name="av2 7fab2350", pc1=pair.pc1, pc2=pair.pc2, fit=fit, fit_id=1,
+                     ground1=fit.ground1, gt_flow=pair.flow)
+
+
 def edit_latency(preset: str, trials: int) -> None:
     from app.web.viewer import Viewer
     from sfl_core.labeller.flow import box_motion
 
-    sim, scene = oracle_scene(preset)
+    if preset == "av2":
+        scene = av2_scene()
+        if scene is None:
+            print("av2: ../shared/data/av2-api is absent, skipped")
+            return
+    else:
+        _, scene = oracle_scene(preset)
     viewer = Viewer(port=0)
     viewer.start()
     try:
@@ -80,7 +106,7 @@ def edit_latency(preset: str, trials: int) -> None:
                 server[kind].append(1000 * out["seconds"])
                 time.sleep(0.1)
         n = len(scene.pc1)
-        print(f"edit -> redrawn /pair/warped message, {preset} pair at full resolution ({n} source rows, "
+        print(f"edit -> redrawn /pair/warped message, {scene.name} ({preset}) at full resolution ({n} source rows, "
               f"{len(scene.pc2)} target rows), {trials} trials each, warm (first edit {1000 * first:.0f} ms with the "
               f"target's KD-tree):")
         for kind in kinds:
@@ -106,8 +132,9 @@ def edit_latency(preset: str, trials: int) -> None:
             t = time.perf_counter()
             fixed = edit_fit(wrong, scene.pc1, [{"op": "fit_motion", "box": k}], target=scene.pc2)
             times.append(1000 * (time.perf_counter() - t))
-            before.append(float(np.linalg.norm(wrong.flow[rows] - scene.gt_flow[rows], axis=1).mean()))
-            after.append(float(np.linalg.norm(fixed.flow[rows] - scene.gt_flow[rows], axis=1).mean()))
+            ok = rows & np.isfinite(scene.gt_flow).all(axis=1)
+            before.append(float(np.linalg.norm(wrong.flow[ok] - scene.gt_flow[ok], axis=1).mean()))
+            after.append(float(np.linalg.norm(fixed.flow[ok] - scene.gt_flow[ok], axis=1).mean()))
         print(f"fit_motion on {len(boxes)} moving boxes (rows {int(fit.box_points[boxes].min())}-"
               f"{int(fit.box_points[boxes].max())}): {_stats(times)}; box EPE {np.median(before):.3f} m typed wrong -> "
               f"{np.median(after):.4f} m fitted (medians; worst after {max(after):.4f} m); warm, the first call in the process "
@@ -203,7 +230,8 @@ def browser(n_boxes: int) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=20)
-    ap.add_argument("--preset", default="benchmark")
+    ap.add_argument("--preset", default="benchmark", help="a synthetic preset, or av2 for the real Argoverse 2 pair "
+                    "with the labeller's fit")
     ap.add_argument("--boxes", type=int, default=60)
     ap.add_argument("--no-browser", action="store_true")
     args = ap.parse_args()

@@ -188,6 +188,15 @@ def test_review_walkthrough(browser, server):
     assert focus["look_at"] == pytest.approx(boxes["boxes"][0]["centre"])
     _until(lambda: np.allclose(_view(page)["cameras"][0]["look_at"], focus["look_at"], atol=0.05),
            lambda: f"the browser's camera does not look at the box: {_view(page)['cameras']}")
+    # Selecting in 3D: the box the camera looks at is under the middle of the canvas.
+    page.evaluate("fetch('/api/viewer/views/' + document.body.dataset.view + '/select', {method: 'POST',"
+                  " headers: {'content-type': 'application/json'}, body: JSON.stringify({box: null})})")
+    frame.get_by_role("button", name="Select a box in 3D").click()
+    canvas = frame.locator("canvas[data-engine]").first
+    bb = canvas.bounding_box()
+    canvas.click(position={"x": bb["width"] / 2, "y": bb["height"] / 2})
+    _until(lambda: _draft(page)["selected"] == boxes["boxes"][0]["box"],
+           lambda: f"the click in 3D did not select the box: {_draft(page)['selected']}")
 
     # Re-labelled behind the page's back: Accept names the fit it showed and is refused, and
     # the page says so; after a reload the decision goes through.

@@ -93,6 +93,7 @@ class ViewerTab:
         self.viewer, self.path, self.timeout = viewer, path, timeout
         self.received = 0
         self.ws = None
+        self.client_id = None
 
     def __enter__(self) -> "ViewerTab":
         import threading
@@ -113,10 +114,11 @@ class ViewerTab:
         t0 = time.monotonic()
         while True:
             new = set(self.viewer.server.get_clients()) - before
-            if new:
+            if new and self.client_id is None:
                 self.client_id = new.pop()
-                if self.path == "/" or self.client_id in self.viewer._tab_view and self.tab is not None:
-                    break
+            if self.client_id is not None and (self.client_id in self.viewer._lobby if self.path == "/"
+                                               else self.tab is not None):
+                break
             if time.monotonic() - t0 > self.timeout:
                 raise AssertionError(f"the viewer did not take the tab at {self.path} in time")
             time.sleep(0.01)

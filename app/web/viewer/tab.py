@@ -49,6 +49,7 @@ class Tab:
         self.handles: dict[str, Any] = {}
         self._rows1 = np.zeros(0, np.int64)
         self._quiet = False
+        self._click_callback = None
         self.camera_target: dict | None = None
         """The last camera pose this tab was sent (``look_at``, ``position``), or None."""
 
@@ -240,9 +241,13 @@ class Tab:
         scene = self.client.scene
         self.edit_md.content = "Click in the 3D view." if purpose == "add" else "Click on a box in the 3D view."
 
-        @scene.on_pointer_event("click")
+        if self._click_callback is not None:  # a second press replaces the waiting one
+            scene.remove_click_callback(self._click_callback)
+
+        @scene.on_click()
         def _clicked(event) -> None:
-            scene.remove_pointer_callback()
+            scene.remove_click_callback(_clicked)
+            self._click_callback = None
             origin, direction = event.ray_origin, event.ray_direction
             if origin is None or direction is None:
                 return
@@ -259,6 +264,8 @@ class Tab:
                     self.edit_md.content = "That click does not reach the ground."
                 else:
                     self._add_box(at)
+
+        self._click_callback = _clicked
 
     def draw_fit(self) -> None:
         """Redraw what depends on the fit (warped cloud, boxes, flow, source colours, the selected
