@@ -3,6 +3,8 @@ renders nothing, and a synthetic pair with an oracle fit (the scene's own boxes 
 
 from __future__ import annotations
 
+import contextlib
+import socket
 import threading
 import time
 
@@ -121,3 +123,42 @@ def oracle_scene(preset: str = "default", seed: int = 1):
     scene = PairScene(project="bench", pair_id=1, name=p.name or "bench", pc1=p.pc1, pc2=p.pc2, fit=fit, fit_id=1,
                       ground1=p.ground1, gt_flow=p.flow)
     return sim, scene
+
+
+@contextlib.contextmanager
+def served(app):
+    """Run the FastAPI ``app`` under uvicorn in a thread on a free loopback port; yields its base URL."""
+    import uvicorn
+
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    while not server.started:
+        time.sleep(0.05)
+    try:
+        yield f"http://127.0.0.1:{sock.getsockname()[1]}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+
+
+LAUNCH_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+               "--disable-component-update", "--disable-sync", "--enable-unsafe-swiftshader"]
+"""Chromium flags of the browser benchmarks (headless, software WebGL)."""
+
+
+def playwright_or_none():
+    """Playwright's ``sync_playwright``, or None (saying why) without Debian's chromium or Playwright."""
+    from pathlib import Path
+
+    if not Path("/usr/bin/chromium").exists():
+        print("browser: /usr/bin/chromium not installed, skipped")
+        return None
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        print("browser: playwright not installed, skipped")
+        return None
+    return sync_playwright

@@ -23,18 +23,13 @@ built on the first edit, are outside them and printed on their own.
 from __future__ import annotations
 
 import argparse
-import socket
 import statistics
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
-from web_common import ViserProbe, oracle_scene
-
-LAUNCH_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-               "--disable-component-update", "--disable-sync", "--enable-unsafe-swiftshader"]
+from web_common import LAUNCH_ARGS, ViserProbe, oracle_scene, playwright_or_none, served
 
 
 def _stats(xs) -> str:
@@ -161,17 +156,10 @@ def _project(root: Path, n_boxes: int) -> None:
 
 
 def browser(n_boxes: int) -> None:
-    if not Path("/usr/bin/chromium").exists():
-        print("browser: /usr/bin/chromium not installed, skipped")
-        return
-    try:
-        from playwright.sync_api import sync_playwright
-    except ImportError:
-        print("browser: playwright not installed, skipped")
+    sync_playwright = playwright_or_none()
+    if sync_playwright is None:
         return
     import sys
-
-    import uvicorn
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from app.web.main import create_app
@@ -181,15 +169,7 @@ def browser(n_boxes: int) -> None:
         projects = Path(tmp) / "projects"
         _project(projects / "demo", n_boxes)
         app = create_app(Settings(projects_dir=projects, viser_port=0))
-        sock = socket.socket()
-        sock.bind(("127.0.0.1", 0))
-        server = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
-        thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-        thread.start()
-        while not server.started:
-            time.sleep(0.05)
-        base = f"http://127.0.0.1:{sock.getsockname()[1]}"
-        try:
+        with served(app) as base:
             with sync_playwright() as p:
                 b = p.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=LAUNCH_ARGS)
                 page = b.new_page(viewport={"width": 1200, "height": 850})
@@ -222,9 +202,6 @@ def browser(n_boxes: int) -> None:
                 print(f"two reviewers on two pairs (two browser contexts): each 3D view shows its own pair: {ok} "
                       f"({time.perf_counter() - t:.1f} s for both pages)")
                 b.close()
-        finally:
-            server.should_exit = True
-            thread.join(timeout=10)
 
 
 def main() -> None:

@@ -12,28 +12,22 @@ the pairs table, 5 repeats), plus paging and re-sorting the table.
 from __future__ import annotations
 
 import argparse
-import socket
 import statistics
 import tempfile
-import threading
 import time
 import urllib.request
 from pathlib import Path
 
 from store_queries import fill, timed
+from web_common import LAUNCH_ARGS, playwright_or_none, served
 
 from app.store import Store
-
-LAUNCH_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-               "--disable-component-update", "--disable-sync", "--enable-unsafe-swiftshader"]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pairs", type=int, default=10_000)
     args = ap.parse_args()
-
-    import uvicorn
 
     from app.web.main import create_app
     from app.web.settings import Settings
@@ -43,15 +37,7 @@ def main() -> None:
         with Store.create(projects / "big") as store:
             fill(store, args.pairs)
         app = create_app(Settings(projects_dir=projects, viser_port=0))
-        sock = socket.socket()
-        sock.bind(("127.0.0.1", 0))
-        server = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
-        thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-        thread.start()
-        while not server.started:
-            time.sleep(0.05)
-        base = f"http://127.0.0.1:{sock.getsockname()[1]}"
-        try:
+        with served(app) as base:
             def get(url: str) -> int:
                 with urllib.request.urlopen(base + url) as res:  # urllib: httpx adds ~40 ms per call here
                     res.read()
@@ -69,19 +55,11 @@ def main() -> None:
                 assert get(url) == 200, url
                 print(f"  {label:<36} {1000 * timed(lambda: get(url), 7):7.1f} ms")
             _browser(base)
-        finally:
-            server.should_exit = True
-            thread.join(timeout=10)
 
 
 def _browser(base: str) -> None:
-    if not Path("/usr/bin/chromium").exists():
-        print("browser: /usr/bin/chromium not installed, skipped")
-        return
-    try:
-        from playwright.sync_api import sync_playwright
-    except ImportError:
-        print("browser: playwright not installed, skipped")
+    sync_playwright = playwright_or_none()
+    if sync_playwright is None:
         return
     with sync_playwright() as p:
         b = p.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=LAUNCH_ARGS)

@@ -276,19 +276,10 @@ class Tab:
         if s is None or s.fit is None:
             return
         with self.client.atomic():
-            flow = s.fit.flow
-            warped_rows = self._rows1[np.isfinite(flow[self._rows1]).all(axis=1)]
-            self._cloud("warped", s.pc1[warped_rows] + flow[warped_rows], LAYER_COLOURS["warped"])
             handle = self.handles.get("/pair/source")
             if handle is not None and v.display["colour_mode"] != "layer":
                 handle.colors = v.source_colours(self._rows1)
-            self.draw_boxes()
-            seg, cols = flow_segments(s.pc1, flow, s.fit.dynamic, v.viewer.flow_vectors)
-            if len(seg):
-                self.handles["/pair/flow"] = self.client.scene.add_line_segments(
-                    "/pair/flow", seg, cols, thickness=1.5, thickness_units="screen", visible=self._visible("flow"))
-            else:
-                self._remove("flow")
+            self._draw_fit_layers()
             self.draw_selection()
 
     def draw_selection(self) -> None:
@@ -445,17 +436,22 @@ class Tab:
                     self._remove(layer)
                 self.preview_md.content = v.preview_text
                 return
-            flow = s.fit.flow
-            warped_rows = self._rows1[np.isfinite(flow[self._rows1]).all(axis=1)]
-            self._cloud("warped", s.pc1[warped_rows] + flow[warped_rows], LAYER_COLOURS["warped"])
-            self.draw_boxes()
-            seg, cols = flow_segments(s.pc1, flow, s.fit.dynamic, v.viewer.flow_vectors)
-            if len(seg):
-                self.handles["/pair/flow"] = self.client.scene.add_line_segments(
-                    "/pair/flow", seg, cols, thickness=1.5, thickness_units="screen", visible=self._visible("flow"))
-            else:
-                self._remove("flow")
+            self._draw_fit_layers()
             self.draw_preview()
+
+    def _draw_fit_layers(self) -> None:
+        """The layers the fit makes: the warped source, the boxes and the flow vectors."""
+        s = self.view.scene
+        flow = s.fit.flow
+        warped_rows = self._rows1[np.isfinite(flow[self._rows1]).all(axis=1)]
+        self._cloud("warped", s.pc1[warped_rows] + flow[warped_rows], LAYER_COLOURS["warped"])
+        self.draw_boxes()
+        seg, cols = flow_segments(s.pc1, flow, s.fit.dynamic, self.view.viewer.flow_vectors)
+        if len(seg):
+            self.handles["/pair/flow"] = self.client.scene.add_line_segments(
+                "/pair/flow", seg, cols, thickness=1.5, thickness_units="screen", visible=self._visible("flow"))
+        else:
+            self._remove("flow")
 
     def camera(self) -> dict | None:
         """Where this tab's browser says its camera is (``look_at``, ``position``), or None before
