@@ -82,8 +82,19 @@ def _project(project: str, *, as_json: bool = False) -> Iterator["Store"]:
             yield store
 
 
+MAX_ID = 2**62
+"""The largest row id a command takes (SQLite integers are 64-bit)."""
+MAX_COUNT = 10**12
+"""The largest count (``--limit``, ``--offset``) a command takes."""
+MAX_WORKERS = 1024
+"""The most processes or threads a command starts."""
+MAX_IDS = 1_000_000
+"""The most pair ids one command names (ranges included)."""
+
+
 def parse_ids(tokens: List[str] | str) -> list[int]:
-    """Pair ids from ``"3"``, ``"3-7"``, ``"1,4,9-12"`` tokens (``ValueError`` naming a bad one)."""
+    """Pair ids from ``"3"``, ``"3-7"``, ``"1,4,9-12"`` tokens (``ValueError`` naming a bad one,
+    an id above :data:`MAX_ID` or more than :data:`MAX_IDS` ids)."""
     if isinstance(tokens, str):
         tokens = [tokens]
     out: list[int] = []
@@ -100,6 +111,10 @@ def parse_ids(tokens: List[str] | str) -> list[int]:
                 raise ValueError(f"{part!r} is not a pair id or range (use 3, 3-7 or 1,4,9-12)") from None
             if a < 1 or b < a:
                 raise ValueError(f"{part!r} is not a valid pair id range (ids start at 1, ranges go up)")
+            if b > MAX_ID:
+                raise ValueError(f"{part[:40]!r}: pair ids go up to {MAX_ID}")
+            if len(out) + (b - a + 1) > MAX_IDS:
+                raise ValueError(f"{part[:40]!r}: name at most {MAX_IDS} pair ids in one command")
             out.extend(range(a, b + 1))
     return list(dict.fromkeys(out))
 
@@ -137,9 +152,9 @@ def demo(
     project: Path = typer.Option(DEFAULT_DEMO_PROJECT, "--project", help="Project folder of the demo."),
     pairs: int = typer.Option(5, "--pairs", min=1, max=100, help="Number of synthetic pairs."),
     preset: str = typer.Option("default", "--preset", help="Synthetic scene preset (tiny, default, benchmark)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the first pair; pair k uses seed + k."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Seed of the first pair; pair k uses seed + k."),
     label_preset: str = typer.Option("kitti", "--label-preset", help="Labeller preset (kitti, argoverse2, nuscenes, fast)."),
-    workers: int = typer.Option(min(_default_workers(), 5), "-j", "--workers", min=1, help="Labelling processes."),
+    workers: int = typer.Option(min(_default_workers(), 5), "-j", "--workers", min=1, max=MAX_WORKERS, help="Labelling processes."),
     force: bool = typer.Option(False, "--force", help="Rewrite the demo pairs (and so label them again)."),
     no_serve: bool = typer.Option(False, "--no-serve", help="Only create and label the project; do not start the web tool."),
     host: str = typer.Option("127.0.0.1", "--host", help="Address the web tool binds to."),
@@ -206,8 +221,8 @@ def import_(
     project: str = typer.Argument(..., help="Project folder or name."),
     source: Path = typer.Argument(..., help="Sequence folder, pair file, or folder of pair files."),
     format: str = typer.Option(..., "--format", help="kitti, argoverse2, nuscenes, folder or pairs."),
-    step: int = typer.Option(1, "--step", min=1, help="Frame distance of a pair (sequences)."),
-    limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Import at most N pairs."),
+    step: int = typer.Option(1, "--step", min=1, max=100_000, help="Frame distance of a pair (sequences)."),
+    limit: Optional[int] = typer.Option(None, "--limit", min=1, max=MAX_COUNT, help="Import at most N pairs."),
     preset: Optional[str] = typer.Option(None, "--preset", help="Labeller preset recorded for the new pairs."),
     as_json: bool = typer.Option(False, "--json", help="Print the import report as JSON."),
 ) -> None:
@@ -234,12 +249,12 @@ def import_(
 def label(
     project: str = typer.Argument(..., help="Project folder or name."),
     preset: Optional[str] = typer.Option(None, "--preset", help="Labeller preset for every pair (default: each pair's own)."),
-    workers: int = typer.Option(_default_workers(), "-j", "--workers", min=1, help="Worker processes (or local Dask workers)."),
+    workers: int = typer.Option(_default_workers(), "-j", "--workers", min=1, max=MAX_WORKERS, help="Worker processes (or local Dask workers)."),
     pairs: Optional[str] = typer.Option(None, "--pairs", help="Only these pair ids, e.g. 3,5,10-20."),
     redo: bool = typer.Option(False, "--redo", help="Label again pairs that already have a fit."),
     engine: str = typer.Option("process", "--engine", help="process (local pool), dask, or inline (this process)."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address, e.g. tcp://HOST:8786."),
-    threads: int = typer.Option(1, "--threads", min=1, help="torch threads per task."),
+    threads: int = typer.Option(1, "--threads", min=1, max=MAX_WORKERS, help="torch threads per task."),
     as_json: bool = typer.Option(False, "--json", help="Print the run report as JSON (no progress bar)."),
 ) -> None:
     """Auto-label the pending pairs of PROJECT in parallel; failures are recorded, the batch goes on."""
@@ -284,7 +299,7 @@ def review(
     args: List[str] = typer.Argument(..., metavar="PAIR... accept|reject", help="Pair ids (3, 3-7, 1,4) then the decision."),
     note: str = typer.Option("", "--note", help="A note kept with the decision."),
     reviewer: Optional[str] = typer.Option(None, "--reviewer", help="Reviewer name (default: your user name)."),
-    fit: Optional[int] = typer.Option(None, "--fit", min=1, help="The fit you judged (one pair): refused when the pair's current fit is another."),
+    fit: Optional[int] = typer.Option(None, "--fit", min=1, max=MAX_ID, help="The fit you judged (one pair): refused when the pair's current fit is another."),
     as_json: bool = typer.Option(False, "--json", help="Print the recorded reviews as JSON."),
 ) -> None:
     """Accept or reject pairs without the web tool (several ids at once; the latest decision wins)."""
@@ -314,7 +329,7 @@ def export(
     augment: str = typer.Option("paper", "--augment", help="Augmentation preset: paper, none or traditional."),
     points: str = typer.Option("8192", "--points", help="Points per sample, or 'all' for every row of the scoring region (0 means all too)."),
     format: str = typer.Option("npz", "--format", help="npz or kitti-sf."),
-    seed: int = typer.Option(0, "--seed", min=0, help="Base seed of the augmentation and sampling."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Base seed of the augmentation and sampling."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT when it holds an earlier sfl export."),
     from_manifest: Optional[Path] = typer.Option(None, "--from-manifest", help="Regenerate the export a manifest.json describes."),
     as_json: bool = typer.Option(False, "--json", help="Print the export report as JSON."),
@@ -383,8 +398,8 @@ def pairs(
     status: Optional[List[str]] = typer.Option(None, "--status", help="Only pairs with this status (repeatable)."),
     sort: str = typer.Option("id", "--sort", help="id, name, status, quality, epe, mdyn or updated."),
     desc: bool = typer.Option(False, "--desc", help="Descending (with --sort quality: worst first)."),
-    limit: Optional[int] = typer.Option(None, "--limit", min=0, help="At most N rows."),
-    offset: int = typer.Option(0, "--offset", min=0, help="Skip the first N rows."),
+    limit: Optional[int] = typer.Option(None, "--limit", min=0, max=MAX_COUNT, help="At most N rows."),
+    offset: int = typer.Option(0, "--offset", min=0, max=MAX_COUNT, help="Skip the first N rows."),
     as_json: bool = typer.Option(False, "--json", help="Print the rows as JSON."),
 ) -> None:
     """One row per pair: id, frames, status, quality, EPE and mDyn when ground truth exists."""
@@ -431,7 +446,7 @@ def inspect(
 @app.command()
 def fits(
     project: str = typer.Argument(..., help="Project folder or name."),
-    pair: int = typer.Argument(..., min=1, help="Pair id."),
+    pair: int = typer.Argument(..., min=1, max=MAX_ID, help="Pair id."),
     as_json: bool = typer.Option(False, "--json", help="Print the revisions as JSON."),
 ) -> None:
     """A pair's fit revisions, newest first: which is current and which a reviewer accepted."""
@@ -468,9 +483,9 @@ def estimate(
     frame: str = typer.Option("lidar", "--frame", help="Frame of the input AND output: lidar (z up) or camera (y down, z forward)."),
     points: Optional[str] = typer.Option(
         None, "--points", help="Points sampled per scan for the fit (preset default 8192), or 'all' for every non-ground row."),
-    iters: Optional[int] = typer.Option(None, "--iters", min=0, help="Maximum optimiser iterations."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the point sampling."),
-    threads: int = typer.Option(1, "--threads", min=1, help="torch threads (batch runs use one per process)."),
+    iters: Optional[int] = typer.Option(None, "--iters", min=0, max=1_000_000, help="Maximum optimiser iterations."),
+    seed: Optional[int] = typer.Option(None, "--seed", min=0, max=2**32 - 1, help="Seed of the point sampling."),
+    threads: int = typer.Option(1, "--threads", min=1, max=MAX_WORKERS, help="torch threads (batch runs use one per process)."),
 ) -> None:
     """Fit boxes and motions to one pair and write a flow for every row of the source file."""
     from app.estimate import run_estimate
@@ -510,8 +525,21 @@ def version() -> None:
 
 
 def main() -> None:
-    """Console-script entry point."""
-    app()
+    """Console-script entry point. A bad option or argument ends in click's one-line usage error;
+    under ``--json`` the JSON error object is printed on stdout too."""
+    import sys
+
+    try:
+        rc = app(standalone_mode=False)
+    except typer.Abort:
+        typer.secho("Aborted.", fg=typer.colors.RED, err=True)
+        sys.exit(1)
+    except typer.TyperException as exc:  # a bad option, argument or value (click's usage errors)
+        if "--json" in sys.argv[1:]:
+            typer.echo(json.dumps({"ok": False, "error": exc.format_message(), "status": exc.exit_code}))
+        exc.show()
+        sys.exit(exc.exit_code)
+    sys.exit(rc if isinstance(rc, int) else 0)
 
 
 if __name__ == "__main__":

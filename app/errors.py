@@ -137,6 +137,13 @@ class JobCancelled(KeyboardInterrupt):
     calls record the job as cancelled and clean up as they do for Ctrl-C."""
 
 
+def some_ids(ids, shown: int = 10) -> str:
+    """``"3, 5, 9"``, or the first ``shown`` ids and how many more: an error names ids boundedly."""
+    ids = list(ids)
+    head = ", ".join(str(i) for i in ids[:shown])
+    return head if len(ids) <= shown else f"{head} and {len(ids) - shown:,} more"
+
+
 ERROR_TABLE: tuple[tuple[type[BaseException], int, int], ...] = (
     # (class, exit code of the CLI, HTTP status)
     (NotFoundError, 2, 404),
@@ -148,12 +155,13 @@ ERROR_TABLE: tuple[tuple[type[BaseException], int, int], ...] = (
     (StoreBusy, 1, 503),
     (StorePermissionError, 1, 403),
     (ValueError, 2, 422),
+    (OverflowError, 2, 422),
     (StoreError, 1, 500),
 )
 """How each error ends: exit code 2 means bad arguments or an unknown project or pair, 1 that
 the project's state or the machine refused; the HTTP statuses follow the same split."""
 
-USER_ERRORS: tuple[type[BaseException], ...] = (StoreError, ValueError, FileNotFoundError)
+USER_ERRORS: tuple[type[BaseException], ...] = (StoreError, ValueError, FileNotFoundError, OverflowError)
 """The errors a front end shows as one sentence (anything else is a bug and is logged)."""
 
 

@@ -21,7 +21,7 @@ from app.errors import InvalidProjectPath
 DEFAULT_PROJECTS_DIR = Path("projects")
 """Where bare project names live, relative to the working directory."""
 
-_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
 
 
 def check_project_name(name: str) -> str:
@@ -30,7 +30,7 @@ def check_project_name(name: str) -> str:
     Valid: 1-100 characters, letters, digits, ``.``, ``_``, ``-``, starting with a letter or digit
     (so never ``.``, ``..``, a hidden folder, or anything with a path separator).
     """
-    if not isinstance(name, str) or not _NAME.match(name):
+    if not isinstance(name, str) or not _NAME.fullmatch(name):  # fullmatch: "$" would let a final newline in
         raise InvalidProjectPath(
             f"invalid project name {name!r}: use 1-100 letters, digits, '.', '_' or '-', starting with a letter or digit"
         )

@@ -579,3 +579,34 @@ def test_edits_of_a_pair_relabelled_meanwhile_are_kept_but_not_saved(client):
     assert "changed since you opened it" in _error(client.post(f"{v}/draft/save", json={"author": "ann"}), 409)
     discarded = client.delete(f"{v}/draft").json()
     assert discarded["draft"] is None and discarded["fit_id"] == client.get("/api/projects/demo/pairs/1").json()["fit_id"]
+
+
+def test_integers_beyond_the_store_names_in_full_and_methods(client):
+    big = 2**63
+    for method, url, body in (
+        ("GET", f"/api/projects/demo/pairs/next?after={big}", None),
+        ("POST", "/api/projects/demo/reviews", {"pair_ids": [big], "decision": "accept", "reviewer": "x"}),
+        ("POST", "/api/projects/demo/jobs/label", {"pair_ids": [1, big]}),
+        ("POST", "/api/projects/demo/pairs/1/reviews", {"decision": "accept", "reviewer": "x", "fit_id": big}),
+        ("POST", "/api/projects/demo/pairs/1/edits", {"base_fit_id": big, "author": "x", "ops": [{"op": "delete", "box": 0}]}),
+        ("GET", f"/api/projects/demo/pairs/{big}", None),
+    ):
+        res = client.request(method, url, json=body)
+        assert res.status_code == 422, (url, res.status_code, res.text)
+        assert res.json()["ok"] is False and "less than or equal" in res.json()["error"]
+    # A name with a final newline is not a name.
+    assert "invalid export name" in _error(client.post("/api/projects/demo/exports", json={"name": "evil\n"}), 422)
+    _error(client.get("/api/projects/demo%0A"), 422)
+    # Many unknown ids: the message names a few and counts the rest.
+    res = client.post("/api/projects/demo/reviews", json={"pair_ids": list(range(1000, 101_000)), "decision": "reject",
+                                                          "reviewer": "x"})
+    assert res.status_code == 404 and len(res.text) < 500 and "99,990 more" in res.json()["error"]
+    # 405 says what is allowed; HEAD is answered like GET, without a body.
+    res = client.post("/api/health")
+    assert res.status_code == 405 and res.headers["allow"] == "GET" and "allowed: GET" in res.json()["error"]
+    head = client.head("/api/projects/demo/pairs")
+    assert head.status_code == 200 and head.content == b"" and int(head.headers["content-length"]) > 0
+    assert client.head("/projects/demo").status_code == 200
+    schema = client.get("/openapi.json").json()
+    responses = schema["paths"]["/api/projects/{project}/pairs/{pair_id}"]["get"]["responses"]
+    assert {"400", "404", "405", "422", "503"} <= set(responses)

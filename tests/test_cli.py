@@ -248,3 +248,29 @@ def test_estimate_points_all_fits_every_non_ground_row(tmp_path):
     for bad, why in (("lots", "a number of points or 'all'"), ("0", "at least 64")):
         res = runner.invoke(app, ["estimate", str(src), str(tgt), "--out", str(out), "--points", bad])
         assert res.exit_code == 2 and why in res.output and "Traceback" not in res.output
+
+
+def test_numbers_beyond_range_and_bad_options_end_in_one_line_and_json(tmp_path):
+    import json as _json
+
+    root = tmp_path / "p"
+    assert runner.invoke(app, ["init", str(root)]).exit_code == 0
+
+    def sfl(*args):
+        return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, cwd=ROOT)
+
+    for args, says in (
+        (["review", str(root), "9223372036854775808", "accept", "--json"], "pair ids go up to"),
+        (["review", str(root), "1-99999999999", "accept", "--json"], "at most 1000000 pair ids"),
+        (["pairs", str(root), "--limit", "99999999999999999999999", "--json"], "less than or equal"),
+        (["label", str(root), "--pairs", "1,9223372036854775808", "--json"], "pair ids go up to"),
+        (["fits", str(root), "9223372036854775808", "--json"], "less than or equal"),
+    ):
+        res = sfl(*args)
+        assert res.returncode == 2, (args, res.returncode, res.stderr)
+        assert "Traceback" not in res.stderr, res.stderr
+        err = _json.loads(res.stdout.strip().splitlines()[-1])
+        assert err["ok"] is False and says in err["error"], (args, err)
+    res = sfl("init", "nl\n")
+    assert res.returncode == 2 and "invalid project name" in res.stderr and not (ROOT / "nl\n").exists()
+    assert sfl("nosuch").returncode == 2 and sfl("--help").returncode == 0

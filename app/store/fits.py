@@ -51,8 +51,8 @@ class FitTable(Table):
 
         if origin not in FIT_ORIGINS:
             raise ValueError(f"origin must be one of {', '.join(FIT_ORIGINS)}, got {origin!r}")
-        now = utc_now()
         with self.store.write() as db:
+            now = utc_now()  # inside the write lock: time order is commit order
             pair = self._one("SELECT status, fit_id FROM pairs WHERE id = ?", [int(pair_id)])
             if pair is None:
                 raise PairNotFound(pair_id)
@@ -86,8 +86,8 @@ class FitTable(Table):
         Returns False, recording nothing, when the fit is no longer running (a late result of a
         task whose run was already recovered as interrupted).
         """
-        now = utc_now()
         with self.store.write() as db:
+            now = utc_now()  # inside the write lock: time order is commit order
             fit = self._one("SELECT pair_id, job_id, state FROM fits WHERE id = ?", [int(fit_id)])
             if fit is None:
                 raise FitNotFound(fit_id)

@@ -68,8 +68,8 @@ class JobTable(Table):
         """
         if kind not in JOB_KINDS:
             raise InvalidArgument(f"unknown job kind {kind!r}; choose from {', '.join(JOB_KINDS)}")
-        now = utc_now()
         with self.store.write() as db:
+            now = utc_now()  # inside the write lock: time order is commit order
             for job in self._q("SELECT * FROM jobs WHERE kind = ? AND state = 'running'", [kind]):
                 if self._alive(job):
                     if exclusive:

@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Iterable
 
-from app.errors import InvalidArgument, PairNotFound
+from app.errors import InvalidArgument, PairNotFound, some_ids
 
 from .base import Table, finite_or_none, json_ready, placeholders, sql_in, utc_now
 from .schema import GT_FLOW_KINDS, PAIR_STATUSES
@@ -300,7 +300,7 @@ class PairTable(Table):
                 f"SELECT id, status FROM pairs WHERE id IN ({placeholders(len(wanted))})", wanted)} if wanted else {}
         missing = [i for i in wanted if i not in rows]
         if missing:
-            raise PairNotFound(missing[0] if len(missing) == 1 else ", ".join(map(str, missing)), self.store.name)
+            raise PairNotFound(some_ids(missing), self.store.name)
         ok = PENDING_STATUSES + LABELLED_STATUSES if redo else PENDING_STATUSES
         todo = [i for i in wanted if rows[i] in ok]
         return todo, [i for i in wanted if i not in todo]

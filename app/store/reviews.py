@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Iterable
 
-from app.errors import ConflictError, InvalidArgument, PairNotFound
+from app.errors import ConflictError, InvalidArgument, PairNotFound, some_ids
 
 from .base import Table, placeholders, utc_now
 from .schema import DECISIONS
@@ -33,14 +33,14 @@ class ReviewTable(Table):
             raise InvalidArgument("give at least one pair id to review")
         if fit_id is not None and len(ids) != 1:
             raise InvalidArgument("a judged fit id names the fit of one pair; review the pairs one by one")
-        now = utc_now()
         out = []
         with self.store.write() as db:
+            now = utc_now()  # inside the write lock: time order is commit order
             rows = {r["id"]: r for r in self._q(
                 f"SELECT id, status, fit_id FROM pairs WHERE id IN ({placeholders(len(ids))})", ids)}
             missing = [i for i in ids if i not in rows]
             if missing:
-                raise PairNotFound(", ".join(map(str, missing)), self.store.name)
+                raise PairNotFound(some_ids(missing), self.store.name)
             for i in ids:
                 if rows[i]["status"] == "labelling":
                     raise ConflictError(f"pair {i} is being labelled right now; review it when the run has finished")

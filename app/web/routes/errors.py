@@ -32,13 +32,23 @@ class ErrorBody(BaseModel):
     """The HTTP status, repeated."""
 
 
-ERROR_RESPONSES = {code: {"model": ErrorBody} for code in (404, 409, 422)}
+ERROR_RESPONSES = {code: {"model": ErrorBody, "description": text} for code, text in (
+    (400, "the request could not be read"), (404, "no such project, pair, fit, job, export or view"),
+    (405, "the method is not allowed on this route (the Allow header lists the ones that are)"),
+    (409, "the project's state refuses it (busy, changed since, being labelled)"),
+    (422, "a parameter or field is invalid (the message names it)"),
+    (503, "the project database or its disk failed, or the database is busy"), (507, "the disk is full"))}
 """The ``responses=`` entry of routers, so /docs shows the error shape."""
 
+MAX_MESSAGE = 2000
+"""The longest error message sent (longer ones are cut, saying so)."""
 
-def error_response(status: int, message: str) -> JSONResponse:
-    """The one error shape, as a response."""
-    return JSONResponse({"ok": False, "error": message, "status": status}, status_code=status)
+
+def error_response(status: int, message: str, headers: dict | None = None) -> JSONResponse:
+    """The one error shape, as a response (the message at most :data:`MAX_MESSAGE` characters)."""
+    if len(message) > MAX_MESSAGE:
+        message = message[:MAX_MESSAGE] + f"... ({len(message) - MAX_MESSAGE:,} more characters)"
+    return JSONResponse({"ok": False, "error": message, "status": status}, status_code=status, headers=headers)
 
 
 def _field(loc: tuple) -> str:
@@ -69,8 +79,10 @@ def install_error_handlers(app: FastAPI) -> None:
         if exc.status_code == 404 and message == "Not Found":
             message = f"no such route: {request.method} {request.url.path}"
         elif exc.status_code == 405:
-            message = f"method {request.method} is not allowed on {request.url.path}"
-        return error_response(exc.status_code, message)
+            allowed = (exc.headers or {}).get("Allow", "")
+            message = f"method {request.method} is not allowed on {request.url.path}" + (
+                f" (allowed: {allowed})" if allowed else "")
+        return error_response(exc.status_code, message, headers=exc.headers)
 
     @app.exception_handler(RequestValidationError)
     async def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -87,5 +99,13 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(Exception)
     async def internal(request: Request, exc: Exception) -> JSONResponse:
-        log.exception("internal error on %s %s", request.method, request.url.path)
-        return error_response(500, f"internal error ({type(exc).__name__}: {exc})")
+        import sqlite3
+
+        log.exception("error on %s %s", request.method, request.url.path)
+        if isinstance(exc, sqlite3.Error):
+            return error_response(503, "the project database could not be read or written "
+                                       f"({str(exc)[:200]}); nothing more was changed, see the server log")
+        if isinstance(exc, OSError):
+            return error_response(503, f"a project file could not be read or written "
+                                       f"({exc.strerror or type(exc).__name__}); see the server log")
+        return error_response(500, f"internal error ({type(exc).__name__}); the server log has the details")

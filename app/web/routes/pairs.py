@@ -44,7 +44,7 @@ def read_pairs(
 
 
 @router.get("/next", response_model=NextPair)
-def read_next_pair(store: StoreDep, after: Annotated[int | None, Query(ge=1)] = None) -> dict:
+def read_next_pair(store: StoreDep, after: Annotated[int | None, Query(ge=1, le=2**62)] = None) -> dict:
     """The labelled, unreviewed pair with the worst quality score (pairs whose score could not be
     computed first), skipping ``after`` (the pair on screen)."""
     return {"pair": store.pairs.next_to_review(after=after)}

@@ -13,6 +13,11 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sfl_core.augment.config import SLIDER_LIMITS
 
 
+MAX_ROW_ID = 2**62
+"""The largest row id the API takes (SQLite integers are 64-bit; larger ids are refused, 422)."""
+RowId = Annotated[int, Field(ge=1, le=MAX_ROW_ID)]
+
+
 class _Row(BaseModel):
     model_config = ConfigDict(extra="allow")
 
@@ -83,7 +88,7 @@ class ReviewCreate(BaseModel):
     decision: Literal["accept", "reject"]
     reviewer: str = Field(..., min_length=1, max_length=100, description="who decided")
     note: str = Field("", max_length=4000)
-    fit_id: int | None = Field(None, ge=1, description="the fit the reviewer judged; 409 when the pair's "
+    fit_id: int | None = Field(None, ge=1, le=MAX_ROW_ID, description="the fit the reviewer judged; 409 when the pair's "
                                                        "current fit is another one (re-labelled since)")
 
 
@@ -94,7 +99,7 @@ class BulkReviewCreate(BaseModel):
     decision: Literal["accept", "reject"]
     reviewer: str = Field(..., min_length=1, max_length=100, description="who decided")
     note: str = Field("", max_length=4000)
-    pair_ids: list[int] = Field(..., min_length=1, max_length=100_000)
+    pair_ids: list[RowId] = Field(..., min_length=1, max_length=100_000)
 
 
 class ReviewPublic(_Row):
@@ -164,7 +169,7 @@ class LabelJobCreate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     preset: str | None = Field(None, description="labeller preset for every pair (default: each pair's own)")
-    pair_ids: list[int] | None = Field(None, min_length=1, max_length=100_000)
+    pair_ids: list[RowId] | None = Field(None, min_length=1, max_length=100_000)
     redo: bool = Field(False, description="also relabel pairs that already have a fit")
 
 
@@ -195,7 +200,7 @@ class FitEdit(BaseModel):
     """A reviewer's corrections of the pair's current fit (see :mod:`sfl_core.labeller.edit`)."""
 
     model_config = ConfigDict(extra="forbid")
-    base_fit_id: int = Field(..., ge=1, description="the revision edited; 409 when it is no longer current")
+    base_fit_id: int = Field(..., ge=1, le=MAX_ROW_ID, description="the revision edited; 409 when it is no longer current")
     author: str = Field(..., min_length=1, max_length=100)
     ops: list[dict[str, Any]] = Field(..., min_length=1, max_length=1000, description=(
         "operations in order: {op: set_motion, box, dx, dy, dyaw} (per frame, relative to the ego motion), "
@@ -247,7 +252,7 @@ class FocusBox(BaseModel):
     """Which box of the fit on screen the cameras look at."""
 
     model_config = ConfigDict(extra="forbid")
-    box: int = Field(..., ge=0, description="index into the fit's boxes (the box list's `box`)")
+    box: int = Field(..., ge=0, le=100_000, description="index into the fit's boxes (the box list's `box`)")
 
 
 class DisplayUpdate(BaseModel):
