@@ -40,8 +40,9 @@ class LabelReport:
     """What one ``sfl label`` run did (``--json`` prints :meth:`to_dict`).
 
     total: pairs this run set out to label; done / failed: results recorded; requeued: pairs put
-    back untouched (interrupted, disk full); skipped: requested pairs left alone (not pending, no
-    ``--redo``); failures: ``[{"pair_id", "error"}]``; state: the job's final state.
+    back untouched (interrupted, disk full); recovered: pairs an earlier run left in flight when its
+    process died, put back before this one started; skipped: requested pairs left alone (not
+    pending, no ``--redo``); failures: ``[{"pair_id", "error"}]``; state: the job's final state.
     """
 
     project: str
@@ -52,6 +53,7 @@ class LabelReport:
     done: int = 0
     failed: int = 0
     requeued: int = 0
+    recovered: int = 0
     skipped: list[int] = field(default_factory=list)
     failures: list[dict] = field(default_factory=list)
     state: str = "done"
@@ -105,6 +107,7 @@ def label_project(
     report = LabelReport(project=store.name, job_id=None, engine=engine, workers=workers)
     job = store.jobs.start("label", params)
     report.job_id = job_id = job["id"]
+    report.recovered = int(job.get("recovered", 0))
     try:
         todo, report.skipped = store.pairs.to_label(pair_ids=pair_ids, redo=redo)
         report.total = len(todo)

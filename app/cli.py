@@ -82,6 +82,10 @@ def _project(project: str, *, as_json: bool = False) -> Iterator["Store"]:
             yield store
 
 
+TOKEN_HELP = ("Access secret every visitor must present (16+ URL-safe characters; default: a fresh one, printed in "
+              "the URL; required with a --host other than loopback).")
+
+
 MAX_ID = 2**62
 """The largest row id a command takes (SQLite integers are 64-bit)."""
 MAX_COUNT = 10**12
@@ -160,6 +164,7 @@ def demo(
     host: str = typer.Option("127.0.0.1", "--host", help="Address the web tool binds to."),
     port: int = typer.Option(8000, "--port", min=1, max=65535, help="Port of the web pages and the JSON API."),
     viser_port: int = typer.Option(8080, "--viser-port", min=0, max=65535, help="Port of the 3D viewer (0 = any free port)."),
+    token: Optional[str] = typer.Option(None, "--token", envvar="SFL_TOKEN", help=TOKEN_HELP),
 ) -> None:
     """Create the demo project (synthetic pairs with exact ground truth, imported and auto-labelled)
     and serve it in the web tool, printing the URL of its project page."""
@@ -171,16 +176,16 @@ def demo(
     typer.echo(summary)
     if no_serve:
         return
-    _serve([project], host=host, port=port, viser_port=viser_port, open_browser=False)
+    _serve([project], host=host, port=port, viser_port=viser_port, open_browser=False, token=token)
 
 
-def _serve(paths, *, host: str, port: int, viser_port: int, open_browser: bool) -> None:
+def _serve(paths, *, host: str, port: int, viser_port: int, open_browser: bool, token: str | None = None) -> None:
     from app.projects import resolve_project_arg
     from app.web.serve import serve as run_server
 
     with _errors_end_in_one_line():
         roots = [resolve_project_arg(str(p)) for p in paths]
-        run_server(roots, host=host, port=port, viser_port=viser_port, open_browser=open_browser)
+        run_server(roots, host=host, port=port, viser_port=viser_port, open_browser=open_browser, token=token)
 
 
 @app.command()
@@ -190,9 +195,11 @@ def serve(
     port: int = typer.Option(8000, "--port", min=1, max=65535, help="Port of the web pages and the JSON API."),
     viser_port: int = typer.Option(8080, "--viser-port", min=0, max=65535, help="Port of the 3D viewer (0 = any free port)."),
     open_browser: bool = typer.Option(False, "--open", help="Open the project page in a browser."),
+    token: Optional[str] = typer.Option(None, "--token", envvar="SFL_TOKEN", help=TOKEN_HELP),
 ) -> None:
-    """Serve projects in the web labelling and inspection tool (pages, JSON API under /api, 3D viewer)."""
-    _serve(projects or [], host=host, port=port, viser_port=viser_port, open_browser=open_browser)
+    """Serve projects in the web labelling and inspection tool (pages, JSON API under /api, 3D
+    viewer), every request checked for the access token in the printed URL."""
+    _serve(projects or [], host=host, port=port, viser_port=viser_port, open_browser=open_browser, token=token)
 
 
 @app.command()
@@ -283,6 +290,8 @@ def label(
         _emit("label", report.to_dict())
         return
     r = report
+    if r.recovered:
+        typer.echo(f"put back {r.recovered} pair(s) an earlier run left in flight when its process stopped")
     if r.total == 0:
         typer.echo(f"nothing to label in {r.project}" + (f" ({len(r.skipped)} requested pairs already labelled; "
                                                           "use --redo)" if r.skipped else ""))
@@ -361,8 +370,11 @@ def status(
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Counts by status, mean quality and EPE, failures, and the next pair to review."""
+    from app.export import stale_partials
+
     with _project(project, as_json=as_json) as store:
         s = store.summary()
+        s["stale_exports"] = [str(p) for p in stale_partials(store.root / "exports")]
     if as_json:
         _emit("status", s)
         return
@@ -386,6 +398,8 @@ def status(
     for job in s["jobs_running"]:
         lines.append(f"running: {job['kind']} job {job['id']}, {job['done'] + job['failed']} of {job['total']} done "
                      f"(process {job['pid']} on {job['host']})")
+    for stale in s["stale_exports"]:
+        lines.append(f"left by an export that stopped: {stale} (removed by the next export)")
     if s["failed"]:
         lines.append(f"failed pairs ({s['failed']}):")
         lines += [f"  {f['pair_id']} {f['name']}: {f['error']}" for f in s["failures"]]

@@ -144,6 +144,9 @@ def served(app):
         thread.join(timeout=10)
 
 
+TOKEN = "benchmark-access-token-0123"
+"""The access token of the web tools the benchmarks start (pages: ``?token=``; API: Bearer)."""
+
 LAUNCH_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
                "--disable-component-update", "--disable-sync", "--enable-unsafe-swiftshader"]
 """Chromium flags of the browser benchmarks (headless, software WebGL)."""

@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from web_common import LAUNCH_ARGS, ViserProbe, oracle_scene, playwright_or_none, served
+from web_common import LAUNCH_ARGS, TOKEN, ViserProbe, oracle_scene, playwright_or_none, served
 
 
 def _stats(xs) -> str:
@@ -168,11 +168,12 @@ def browser(n_boxes: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         projects = Path(tmp) / "projects"
         _project(projects / "demo", n_boxes)
-        app = create_app(Settings(projects_dir=projects, viser_port=0))
+        app = create_app(Settings(projects_dir=projects, viser_port=0, token=TOKEN))
         with served(app) as base:
             with sync_playwright() as p:
                 b = p.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=LAUNCH_ARGS)
                 page = b.new_page(viewport={"width": 1200, "height": 850})
+                page.goto(f"{base}/projects/demo?token={TOKEN}")  # the printed link: sets the access cookie
                 lists, panels = [], []
                 for _ in range(5):
                     t = time.perf_counter()
@@ -191,7 +192,7 @@ def browser(n_boxes: int) -> None:
                 pages = []
                 for pid in (1, 2):
                     pg = b.new_context(viewport={"width": 900, "height": 600}).new_page()
-                    pg.goto(f"{base}/projects/demo/pairs/{pid}")
+                    pg.goto(f"{base}/projects/demo/pairs/{pid}?token={TOKEN}")
                     pg.wait_for_selector("body[data-ready='1']")
                     pages.append(pg)
                 ok = True

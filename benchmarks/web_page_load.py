@@ -19,7 +19,7 @@ import urllib.request
 from pathlib import Path
 
 from store_queries import fill, timed
-from web_common import LAUNCH_ARGS, playwright_or_none, served
+from web_common import LAUNCH_ARGS, TOKEN, playwright_or_none, served
 
 from app.store import Store
 
@@ -36,10 +36,11 @@ def main() -> None:
         projects = Path(tmp) / "projects"
         with Store.create(projects / "big") as store:
             fill(store, args.pairs)
-        app = create_app(Settings(projects_dir=projects, viser_port=0))
+        app = create_app(Settings(projects_dir=projects, viser_port=0, token=TOKEN))
         with served(app) as base:
             def get(url: str) -> int:
-                with urllib.request.urlopen(base + url) as res:  # urllib: httpx adds ~40 ms per call here
+                req = urllib.request.Request(base + url, headers={"Authorization": f"Bearer {TOKEN}"})
+                with urllib.request.urlopen(req) as res:  # urllib: httpx adds ~40 ms per call here
                     res.read()
                     return res.status
 
@@ -64,6 +65,7 @@ def _browser(base: str) -> None:
     with sync_playwright() as p:
         b = p.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=LAUNCH_ARGS)
         page = b.new_page(viewport={"width": 1100, "height": 800})
+        page.goto(f"{base}/projects/big?token={TOKEN}")  # the printed link: sets the access cookie
         loads = []
         for _ in range(5):
             t = time.perf_counter()

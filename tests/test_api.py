@@ -8,8 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
-from web_helpers import ViewerTab, make_project
+from web_helpers import TEST_TOKEN, ViewerTab, api_client, make_project
 
 from app.store import Store
 from app.web.main import create_app
@@ -33,12 +32,13 @@ def projects(template, tmp_path) -> Path:
 
 
 def _app(projects: Path, **kw):
-    return create_app(Settings(projects_dir=projects, viser_port=0, label_engine="inline", label_workers=1, **kw))
+    return create_app(Settings(projects_dir=projects, viser_port=0, label_engine="inline", label_workers=1,
+                               token=TEST_TOKEN, **kw))
 
 
 @pytest.fixture
 def client(projects):
-    with TestClient(_app(projects)) as c:
+    with api_client(_app(projects)) as c:
         yield c
 
 
@@ -407,7 +407,7 @@ def test_label_job_labels_the_pending_pair(client):
 
 
 def test_viewer_off_still_serves_the_api(projects):
-    with TestClient(_app(projects, viewer=False)) as c:
+    with api_client(_app(projects, viewer=False)) as c:
         assert c.get("/api/viewer").json() == {"running": False}
         assert c.get("/api/health").json()["viewer_port"] is None
         assert "viewer" in _error(c.post("/api/projects/demo/pairs/1/view"), 409)
@@ -426,7 +426,7 @@ def test_pages_and_static_files(client):
 def test_explicit_project_paths_and_settings_from_the_environment(tmp_path, projects, monkeypatch):
     elsewhere = tmp_path / "elsewhere"
     shutil.copytree(projects / "demo", elsewhere / "drive7")
-    with TestClient(_app(tmp_path / "empty", project_paths=(elsewhere / "drive7",))) as c:
+    with api_client(_app(tmp_path / "empty", project_paths=(elsewhere / "drive7",))) as c:
         assert [p["name"] for p in c.get("/api/projects").json()["projects"]] == ["drive7"]
         assert c.get("/api/projects/drive7/pairs").json()["total"] == 3
         _error(c.get("/api/projects/demo"), 404)
@@ -463,7 +463,7 @@ def test_reoptimise_streams_to_the_viewer_and_the_gui_button_starts_it(client):
 
 
 def test_stopping_the_server_cancels_its_jobs(projects):
-    with TestClient(_app(projects)) as c:
+    with api_client(_app(projects)) as c:
         job_id = c.post("/api/projects/demo/pairs/2/fits", json={"iterations": 5000}).json()["id"]
         t0 = time.perf_counter()
     assert time.perf_counter() - t0 < 12
@@ -506,8 +506,15 @@ def test_serve_helpers_and_a_served_project(tmp_path, projects):
         while not any("press Ctrl-C" in line for line in lines):
             assert time.monotonic() < deadline and proc.poll() is None, "".join(lines)
             lines.append(proc.stdout.readline())
-        assert f"sfl web tool: http://127.0.0.1:{port}/projects/demo\n" in lines
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/projects/demo") as res:
+        printed = next(line for line in lines if line.startswith("sfl web tool: "))
+        assert printed.startswith(f"sfl web tool: http://127.0.0.1:{port}/projects/demo?token=")
+        token = printed.strip().rsplit("token=", 1)[1]
+        assert len(token) >= 30  # a fresh secret, made at start
+        with pytest.raises(urllib.error.HTTPError) as refused:
+            urllib.request.urlopen(f"http://127.0.0.1:{port}/api/projects/demo")
+        assert refused.value.code == 401
+        req = urllib.request.Request(f"http://127.0.0.1:{port}/api/projects/demo", headers={"Authorization": f"Bearer {token}"})
+        with urllib.request.urlopen(req) as res:
             assert json.load(res)["pairs"] == 3
     finally:
         os.kill(proc.pid, signal.SIGINT)

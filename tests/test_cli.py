@@ -158,9 +158,13 @@ def test_make_run_smoke(tmp_path):
                 url = line.split("sfl web tool:", 1)[1].strip()
         assert url is not None, "".join(lines)
         assert (out / "data" / "pair_000.npz").is_file() and any("demo project in" in ln for ln in lines)
-        with urllib.request.urlopen(url, timeout=30) as resp:
-            assert resp.status == 200 and b"<html" in resp.read().lower()
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/projects/demo", timeout=30) as resp:
+        browser = urllib.request.build_opener(urllib.request.HTTPCookieProcessor())  # keeps the access cookie
+        with browser.open(url, timeout=30) as resp:
+            assert resp.status == 200 and b"<html" in resp.read().lower() and "token" not in resp.url
+        token = url.rsplit("token=", 1)[1]  # the printed link carries the access token
+        req = urllib.request.Request(f"http://127.0.0.1:{port}/api/projects/demo",
+                                     headers={"Authorization": f"Bearer {token}"})
+        with urllib.request.urlopen(req, timeout=30) as resp:
             body = json.loads(resp.read())
             assert body["project"] == "demo" and body["pairs"] == 1
     finally:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from web_helpers import make_project
+from web_helpers import TEST_TOKEN, make_project
 
 from app.store import Store
 from app.web.viewer import LAYER_COLOURS
@@ -53,7 +53,7 @@ def server(tmp_path):
     from app.web.settings import Settings
 
     root = make_project(tmp_path / "projects", "demo", n_pairs=3, labelled=2)
-    app = create_app(Settings(projects_dir=tmp_path / "projects", viser_port=0, label_engine="inline"))
+    app = create_app(Settings(projects_dir=tmp_path / "projects", viser_port=0, label_engine="inline", token=TEST_TOKEN))
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     srv = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
@@ -112,9 +112,14 @@ def test_review_walkthrough(browser, server):
 
     # Project page: counts by status and the pairs table, worst quality first.
     t0 = time.perf_counter()
-    page.goto(f"{base}/projects/demo")
+    page.goto(f"{base}/projects/demo?token={TEST_TOKEN}")
     page.wait_for_selector("body[data-ready='1']")
     load_s = time.perf_counter() - t0
+    # The link with the token logs the browser in: an HttpOnly, SameSite=Strict cookie, and the
+    # token gone from the address bar.
+    assert "token" not in page.evaluate("location.href")
+    cookie = next(c for c in page.context.cookies() if c["name"] == "sfl_token")
+    assert cookie["httpOnly"] and cookie["sameSite"] == "Strict" and cookie["value"] == TEST_TOKEN
     assert page.locator(".card[data-status='labelled'] .n").inner_text() == "2"
     assert page.locator("tr.row").count() == 3
     page.screenshot(path=str(ARTIFACTS / "e2e" / "project.png"))
@@ -263,7 +268,7 @@ def test_two_reviewers_on_two_pairs_each_see_their_own(browser, server):
         ctx = browser.new_context(viewport={"width": 900, "height": 600})
         page = ctx.new_page()
         page.set_default_timeout(40_000)
-        page.goto(f"{base}/projects/demo/pairs/{pair_id}")
+        page.goto(f"{base}/projects/demo/pairs/{pair_id}?token={TEST_TOKEN}")
         page.wait_for_selector("body[data-ready='1']")
         page.fill("#reviewer", f"reviewer{pair_id}")
         page.uncheck("#advance")
@@ -333,7 +338,7 @@ def test_a_missed_mover_is_added_in_the_browser_fitted_accepted_and_exported(bro
     t0 = time.perf_counter()
     page = browser.new_page(viewport={"width": 1200, "height": 900})
     page.set_default_timeout(40_000)
-    page.goto(f"{base}/projects/demo/pairs/1")
+    page.goto(f"{base}/projects/demo/pairs/1?token={TEST_TOKEN}")
     page.wait_for_selector("body[data-ready='1']")
     page.fill("#reviewer", "editor")
     page.uncheck("#advance")

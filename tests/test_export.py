@@ -233,3 +233,39 @@ def test_a_real_export_reads_back_into_the_dataset_with_every_dynamic_box(tmp_pa
         fit = fits[int(np.load(files[i])["pair_id"])]
         rows = np.load(files[i])["rows"][sample["rows"]]
         np.testing.assert_allclose(sample["flow"], fit.flow[rows], atol=1e-4)
+
+
+def test_a_killed_exports_partial_folder_is_listed_then_removed_by_the_next(project, tmp_path):
+    import os
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from app.export import stale_partials
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    host = socket.gethostname().replace("-", "_")
+    out = tmp_path / "exports"
+    out.mkdir()
+    killed = out / f".run.partial-{host}-{dead.pid}-deadbeef"  # what a kill -9 mid-export leaves
+    killed.mkdir()
+    (killed / "000001_000.npz").write_bytes(b"x" * 100)
+    running = out / f".run2.partial-{host}-{os.getpid()}-cafecafe"  # an export this process is writing
+    running.mkdir()
+    abandoned = out / ".run3.partial-otherhost-123-0000ffff"
+    abandoned.mkdir()
+    os.utime(abandoned, (time.time() - 2 * 86400, time.time() - 2 * 86400))
+    assert stale_partials(out) == sorted([killed, abandoned])
+    export_project(project, out / "fresh", ExportOptions(points=256))
+    assert not killed.exists() and not abandoned.exists() and running.exists()
+    assert (out / "fresh" / "manifest.json").is_file()
+    # sfl status lists what is left by an export that stopped in the project's exports folder.
+    exports = project.root / "exports"
+    exports.mkdir(exist_ok=True)
+    left = exports / f".x.partial-{host}-{dead.pid}-00000000"
+    left.mkdir()
+    res = CliRunner().invoke(app, ["status", str(project.root)])
+    assert res.exit_code == 0 and "left by an export that stopped" in res.output and left.name in res.output
+    left.rmdir()

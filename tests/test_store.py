@@ -449,3 +449,37 @@ def test_fits_are_revisions_with_a_parent_origin_and_author(store):
     with pytest.raises(ConflictError, match=f"you edited fit #{second}, its current one is fit #{edited['id']}"):
         store.fits.begin(ids[0], job_id=None, preset="fast", origin="edited", author="bo", base_fit_id=second)
     assert [f["id"] for f in store.fits.select(ids[0])][0] == edited["id"]  # nothing recorded
+
+
+def _dead_job(store) -> dict:
+    """A label job whose process has already exited (as after a kill -9 or a full disk)."""
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    job = store.jobs.start("label", {})
+    with store.write() as db:
+        db.execute("UPDATE jobs SET pid = ? WHERE id = ?", [dead.pid, job["id"]])
+    return job
+
+
+def test_a_run_whose_process_died_reads_as_interrupted_and_its_pairs_come_back(tmp_path):
+    from web_helpers import make_project
+
+    from app.batch import label_project
+
+    root = make_project(tmp_path / "projects", "demo", n_pairs=2, labelled=1)
+    with Store.open(root) as store:
+        job = _dead_job(store)
+        fit = store.fits.begin(2, job_id=job["id"], preset="fast")
+        assert store.pairs.get(2)["status"] == "labelling"
+        seen = store.jobs.get(job["id"])
+        assert seen["state"] == "interrupted" and "is gone" in seen["message"]  # read as it is, not running
+        assert store.jobs.running() == [] and store.summary()["jobs_running"] == []
+        assert [j["id"] for j in store.jobs.select(state="interrupted")] == [job["id"]]
+        # A review of the pair goes through: nothing is labelling it any more.
+        store.reviews.add([2], "reject", reviewer="x")
+        assert store.pairs.get(2)["status"] == "rejected" and store.fits.get(fit["id"])["state"] == "interrupted"
+        # The next label run says what an earlier dead run left and it put back.
+        job2 = _dead_job(store)
+        store.fits.begin(1, job_id=job2["id"], preset="fast")
+        report = label_project(store, engine="inline", pair_ids=[2])
+        assert report.recovered == 1 and store.pairs.get(1)["status"] == "labelled"

@@ -196,14 +196,35 @@ def test_a_duplicated_tab_follows_its_twin_and_a_reload_keeps_the_view(viewer):
 
 
 def test_a_tab_reconnecting_after_a_restart_gets_its_pair_back(viewer, scene):
-    with ViewerTab(viewer, "/view/demo/1/tokenfromearlier") as t:
-        view = viewer.view("tokenfromearlier")
+    earlier = viewer.new_token("demo", 1)  # handed out before the restart: never opened here
+    with ViewerTab(viewer, f"/view/demo/1/{earlier}") as t:
+        view = viewer.view(earlier)
         assert view.pair_id == 1 and set(view.node_names()) == LAYER_NODES and t.tab.view is view
-    with ViewerTab(viewer, "/view/demo/9/tokenmissingpair") as t:
+    missing = viewer.new_token("demo", 9)
+    with ViewerTab(viewer, f"/view/demo/9/{missing}") as t:
         assert "Cannot show pair 9" in t.tab.pair_md.content and "no pair 9" in t.tab.pair_md.content
-        assert viewer.view("tokenmissingpair").node_names() == []
+        assert viewer.view(missing).node_names() == []
     with ViewerTab(viewer, "/") as t:
         assert t.tab is None and viewer.info()["lobby_tabs"] == 1
+
+
+def test_only_view_tokens_this_server_signed_open_a_view(viewer, scene):
+    from app.web.viewer import Viewer as Other
+
+    forged = "a" * 28
+    for path in (f"/view/demo/1/{forged}", f"/view/demo/2/{viewer.new_token('demo', 1)}",
+                 "/view/demo/1/tokenmadeupbyapage"):
+        with ViewerTab(viewer, path, lobby=True) as t:
+            assert t.tab is None  # nothing drawn: no pair reaches a tab without a token of the pair
+    assert all(v["pair_id"] != 2 for v in viewer.info()["views"])
+    assert not viewer.token_valid(forged, "demo", 1) and viewer.token_valid(viewer.new_token("demo", 1), "demo", 1)
+    # A page's kept token survives a restart with the same secret, not one with another.
+    same, other = Other(port=0, secret="s" * 20), Other(port=0, secret="t" * 20)
+    kept = Other(port=0, secret="s" * 20).new_token("demo", 1)
+    assert same.token_valid(kept, "demo", 1) and not other.token_valid(kept, "demo", 1)
+    assert not same.token_valid(kept, "demo", 2) and not same.token_valid(kept, "other", 1)
+    page_token = viewer.open_view("demo", 1, token="pagechosen-token-0001")
+    assert page_token.token != "pagechosen-token-0001"  # a token the server did not sign is replaced
     from app.errors import ViewNotFound
 
     with pytest.raises(ViewNotFound):

@@ -16,6 +16,18 @@ from app.importer import import_source
 from app.store import Store
 
 
+TEST_TOKEN = "test-access-token-0123456789"
+"""The access token of the web tools the tests start."""
+
+
+def api_client(app):
+    """A TestClient of ``app`` that presents :data:`TEST_TOKEN` and a loopback Host (use it as a
+    context manager: the lifespan starts the viewer and the jobs)."""
+    from fastapi.testclient import TestClient
+
+    return TestClient(app, base_url="http://127.0.0.1", headers={"Authorization": f"Bearer {TEST_TOKEN}"})
+
+
 def oracle_fit(sim, noise_m: float = 0.0, seed: int = 0):
     """A :class:`~sfl_core.labeller.fit.MotionFit` of a synthetic pair from its true boxes and
     motions: moving objects kept (P_M 0.95), static ones not (P_M 0.1); ``flow`` = the true flow
@@ -87,10 +99,12 @@ class ViewerTab:
     as the viser page does (its first camera message) and reads whatever the server sends.
 
     Use as a context manager; :attr:`tab` is the server's :class:`~app.web.viewer.Tab` of this
-    client once it has connected (None for a tab without a view)."""
+    client once it has connected (None for a tab without a view). ``lobby``: the server is expected
+    to give this tab no view (default: for the path ``/``)."""
 
-    def __init__(self, viewer, path: str = "/", timeout: float = 10.0) -> None:
+    def __init__(self, viewer, path: str = "/", timeout: float = 10.0, *, lobby: bool | None = None) -> None:
         self.viewer, self.path, self.timeout = viewer, path, timeout
+        self.lobby = path == "/" if lobby is None else lobby
         self.received = 0
         self.ws = None
         self.client_id = None
@@ -116,7 +130,7 @@ class ViewerTab:
             new = set(self.viewer.server.get_clients()) - before
             if new and self.client_id is None:
                 self.client_id = new.pop()
-            if self.client_id is not None and (self.client_id in self.viewer._lobby if self.path == "/"
+            if self.client_id is not None and (self.client_id in self.viewer._lobby if self.lobby
                                                else self.tab is not None):
                 break
             if time.monotonic() - t0 > self.timeout:

@@ -115,3 +115,16 @@ class Table:
 
     def _need_tx(self) -> None:
         assert self.db.conn.in_transaction, "call this inside `with store.write():`"
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists on this machine."""
+    import os
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, as another user's
+        return True
+    return True

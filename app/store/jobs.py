@@ -8,7 +8,7 @@ import socket
 
 from app.errors import InvalidArgument, JobNotFound, ProjectBusy
 
-from .base import Table, age_s, from_json, to_json, utc_now
+from .base import Table, age_s, from_json, pid_alive, to_json, utc_now
 from .schema import JOB_KINDS
 
 STALE_JOB_S = 900.0
@@ -17,19 +17,15 @@ FINAL_STATES: tuple[str, ...] = ("done", "failed", "cancelled")
 """States a job's own process finishes it with (``interrupted`` is set by recovery)."""
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _job_row(row: dict) -> dict:
+def _job_row(row: dict, alive=None) -> dict:
     row["params"] = from_json(row["params"])
     row["cancel_requested"] = bool(row["cancel_requested"])
+    if alive is not None and row["state"] == "running" and not alive(row):
+        # Read as what it is: its process is gone (killed, crashed, or its disk filled up before it
+        # could say so). The next label run, or a review of one of its pairs, records the recovery.
+        row["state"] = "interrupted"
+        row["message"] = (f"the process running this job (pid {row['pid']} on {row['host']}) is gone; "
+                          "its pairs in flight go back when the project is next labelled or reviewed")
     return row
 
 
@@ -42,32 +38,50 @@ class JobTable(Table):
         row = self._one("SELECT * FROM jobs WHERE id = ?", [int(job_id)])
         if row is None:
             raise JobNotFound(job_id)
-        return _job_row(row)
+        return _job_row(row, self._alive)
 
     def select(self, *, limit: int = 50, state: str | None = None) -> list[dict]:
         """The latest jobs, newest first (only those in ``state`` when given)."""
+        if state == "interrupted":  # the recorded ones and those whose process is gone
+            rows = [_job_row(r, self._alive) for r in self._q(
+                "SELECT * FROM jobs WHERE state IN ('interrupted', 'running') ORDER BY id DESC")]
+            return [r for r in rows if r["state"] == "interrupted"][:int(limit)]
         where, params = ("WHERE state = ?", [state]) if state is not None else ("", [])
-        return [_job_row(r) for r in self._q(f"SELECT * FROM jobs {where} ORDER BY id DESC LIMIT ?",
-                                             params + [int(limit)])]
+        rows = [_job_row(r, self._alive) for r in self._q(f"SELECT * FROM jobs {where} ORDER BY id DESC LIMIT ?",
+                                                          params + [int(limit)])]
+        return [r for r in rows if state is None or r["state"] == state]
 
     def running(self) -> list[dict]:
-        """The jobs whose state is ``running``, oldest first."""
-        return [_job_row(r) for r in self._q("SELECT * FROM jobs WHERE state = 'running' ORDER BY id")]
+        """The jobs running now (state ``running`` and their process alive), oldest first."""
+        rows = [_job_row(r, self._alive) for r in self._q("SELECT * FROM jobs WHERE state = 'running' ORDER BY id")]
+        return [r for r in rows if r["state"] == "running"]
+
+    def recover_stale(self) -> int:
+        """Record every job left ``running`` by a process that is gone as ``interrupted``, its
+        running fits requeued and their pairs back to their earlier status, inside the caller's
+        write transaction; returns how many fits were put back."""
+        n = 0
+        for job in self._q("SELECT * FROM jobs WHERE state = 'running'"):
+            if not self._alive(job):
+                n += self._recover(job["id"], "the process running this job stopped before it finished")
+        return n
 
     def _alive(self, job: dict) -> bool:
         if job["host"] == socket.gethostname() and job["pid"] is not None:
-            return _pid_alive(int(job["pid"]))
+            return pid_alive(int(job["pid"]))
         return age_s(job["updated_at"]) < STALE_JOB_S
 
     def start(self, kind: str, params: dict, *, exclusive: bool = True) -> dict:
         """Register a running job of ``kind`` for this process and return its row.
 
         Jobs of the same kind left ``running`` by a process that is gone are recovered first
-        (marked ``interrupted``, their running fits too, their pairs back to their earlier status).
-        With ``exclusive``, a live job of the same kind raises :class:`ProjectBusy`.
+        (marked ``interrupted``, their running fits too, their pairs back to their earlier status;
+        the row's ``recovered`` says how many fits were put back). With ``exclusive``, a live job of
+        the same kind raises :class:`ProjectBusy`.
         """
         if kind not in JOB_KINDS:
             raise InvalidArgument(f"unknown job kind {kind!r}; choose from {', '.join(JOB_KINDS)}")
+        recovered = 0
         with self.store.write() as db:
             now = utc_now()  # inside the write lock: time order is commit order
             for job in self._q("SELECT * FROM jobs WHERE kind = ? AND state = 'running'", [kind]):
@@ -78,13 +92,13 @@ class JobTable(Table):
                             f"{job['pid']} on {job['host']}, started {job['started_at']}); wait for it to finish"
                         )
                     continue
-                self._recover(job["id"], "the process running this job stopped before it finished")
+                recovered += self._recover(job["id"], "the process running this job stopped before it finished")
             cur = db.execute(
                 "INSERT INTO jobs (kind, state, params, pid, host, started_at, updated_at) VALUES (?, 'running', ?, ?, ?, ?, ?)",
                 [kind, to_json(params), os.getpid(), socket.gethostname(), now, now],
             )
             job_id = int(cur.lastrowid)
-        return self.get(job_id)
+        return dict(self.get(job_id), recovered=recovered)
 
     def _recover(self, job_id: int, reason: str) -> int:
         n = self.store.fits.requeue_running(job_id, f"interrupted: {reason}")

@@ -36,6 +36,7 @@ class ReviewTable(Table):
         out = []
         with self.store.write() as db:
             now = utc_now()  # inside the write lock: time order is commit order
+            self.store.jobs.recover_stale()  # a pair "labelling" for a run that died is not being labelled
             rows = {r["id"]: r for r in self._q(
                 f"SELECT id, status, fit_id FROM pairs WHERE id IN ({placeholders(len(ids))})", ids)}
             missing = [i for i in ids if i not in rows]

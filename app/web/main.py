@@ -1,5 +1,6 @@
 """The web tool: ``create_app(settings)`` builds the FastAPI app (JSON API under ``/api``, pages,
-``static/``); its lifespan starts and stops the 3D viewer and the background jobs."""
+``static/``), every request checked for the access token (:mod:`app.web.access`, the token in
+``app.state.access_token``); its lifespan starts and stops the 3D viewer and the background jobs."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from fastapi.staticfiles import StaticFiles
 
 from app.store import software_version
 
+from .access import AccessGuard, allowed_hosts, check_exposure, make_token
 from .routes import ROUTERS
 from .routes.errors import install_error_handlers
 from .routes.pages import STATIC_DIR
@@ -24,10 +26,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     :func:`app.web.serve.serve`.
     """
     settings = settings or Settings()
+    check_exposure(settings.host, settings.token)
+    token = settings.token or make_token()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        state = WebState(settings)
+        state = WebState(settings, token=token)
         state.start()
         app.state.web = state
         try:
@@ -50,6 +54,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     app.add_middleware(HeadAsGet)
+    app.add_middleware(AccessGuard, token=token, hosts=allowed_hosts(settings.host))
+    app.state.access_token = token
     return app
 
 

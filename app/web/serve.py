@@ -45,14 +45,17 @@ def serve(
     viser_port: int = 8080,
     open_browser: bool = False,
     projects_dir: str | Path | None = None,
+    token: str | None = None,
 ) -> None:
     """Serve ``project_paths`` (project folders; others under ``projects_dir`` are served too) until
     Ctrl-C, printing the URL of the first project's page (the project list when none is given)
     and of the 3D viewer once both listen.
 
     Runs uvicorn with one worker and no reload: a second copy would start a second viewer.
+    token: the access secret (:mod:`app.web.access`); None makes a fresh one, which only a
+    loopback ``host`` allows. The printed URL carries it (``?token=...``).
     Raises :class:`~app.store.ProjectNotFound` for a folder that is not a project and
-    :class:`~app.store.InvalidArgument` for a busy port.
+    :class:`~app.store.InvalidArgument` for a busy port or a network address without a token.
     """
     import uvicorn
 
@@ -63,12 +66,24 @@ def serve(
     for p in paths:
         if not (p / DB_NAME).is_file():
             raise ProjectNotFound(p)
+    from .access import check_exposure, is_loopback, make_token
+
+    try:
+        check_exposure(host, token)
+    except ValueError as exc:
+        raise InvalidArgument(str(exc)) from None
     check_port_free(host, port)
+    token = token or make_token()
     extra = {} if projects_dir is None else {"projects_dir": Path(projects_dir)}
-    settings = Settings(host=host, port=port, viser_port=viser_port, project_paths=tuple(paths), **extra)
+    settings = Settings(host=host, port=port, viser_port=viser_port, project_paths=tuple(paths), token=token, **extra)
     app = create_app(settings)
     first = paths[0].resolve().name if paths else None
-    page = project_url(host, port, first)
+    page = f"{project_url(host, port, first)}?token={token}"
+    network = None
+    if host in ("0.0.0.0", "::", ""):
+        network = page.replace("://127.0.0.1:", f"://{socket.gethostname()}:", 1)
+    elif not is_loopback(host):
+        network = page
 
     class Server(uvicorn.Server):
         async def startup(self, sockets=None) -> None:
@@ -77,6 +92,8 @@ def serve(
                 return
             viewer = app.state.web.viewer
             print(f"sfl web tool: {page}", flush=True)
+            if network and network != page:
+                print(f"from the network: {network}", flush=True)
             if viewer is not None:
                 print(f"3D viewer:    {viewer.url}", flush=True)
             print("press Ctrl-C to stop", flush=True)

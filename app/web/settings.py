@@ -52,3 +52,6 @@ class Settings(BaseSettings):
     """Most flow vectors drawn (moving rows first)."""
     live_rate_hz: float = Field(10.0, gt=0.5, le=60.0)
     """Most scene updates per second while an optimisation streams to the viewer."""
+    token: str | None = Field(None, min_length=16, max_length=200, pattern=r"^[A-Za-z0-9._~-]+$")
+    """The secret every request must carry (:mod:`app.web.access`); None: a fresh one is made at
+    start, which only a loopback ``host`` allows."""

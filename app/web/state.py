@@ -67,10 +67,11 @@ class ProjectRegistry:
 class WebState:
     """Everything one running web tool holds: settings, projects, the viewer, the jobs runner."""
 
-    def __init__(self, settings: Settings) -> None:
+    def __init__(self, settings: Settings, *, token: str | None = None) -> None:
         from .jobs import WebJobs
 
         self.settings = settings
+        self.token = token or settings.token
         self.projects = ProjectRegistry(settings.projects_dir, settings.project_paths)
         self.viewer: Viewer | None = None
         self.jobs: WebJobs = WebJobs(self)
@@ -83,7 +84,7 @@ class WebState:
             s = self.settings
             self.viewer = Viewer(host=s.host, port=s.viser_port, max_points=s.max_cloud_points,
                                  flow_vectors=s.flow_vectors, preview_points=s.preview_points,
-                                 live_rate_hz=s.live_rate_hz)
+                                 live_rate_hz=s.live_rate_hz, secret=self.token)
             threading.Thread(target=_warm_imports, name="sfl-warm-imports", daemon=True).start()
             self.viewer.loader = self.load_pair_scene
             self.viewer.on_reoptimise = self.jobs.reoptimise_from_viewer

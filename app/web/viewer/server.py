@@ -5,6 +5,8 @@ Every review page opens its own :class:`~app.web.viewer.view.View` of its pair
 ``/view/PROJECT/PAIR/TOKEN``. When a browser tab connects, the viewer reads that path, finds the
 view (or, after a server restart, opens it again from the path) and gives the tab its own GUI and
 scene nodes (:class:`~app.web.viewer.tab.Tab`): two reviewers on two pairs each see their own.
+View tokens are signed with the web tool's access token: only an authorised request gets one, and
+a path with a token this server did not make (for that pair) shows nothing.
 Nothing is drawn in viser's shared scene; a tab that connects without a view path is told to open
 a pair from the project page.
 
@@ -14,6 +16,9 @@ connected is never dropped); a page whose view was dropped opens it again on rec
 
 from __future__ import annotations
 
+import base64
+import hashlib
+import hmac
 import logging
 import re
 import secrets
@@ -51,7 +56,9 @@ class Viewer:
     host / port: where viser listens (port 0 = any free port; a busy port moves to the next free
     one, so read :attr:`port`). max_points: most points per cloud layer drawn; flow_vectors: most
     flow vectors; preview_points: source rows of the augmentation preview; live_rate_hz: most
-    scene updates per second while an optimisation streams; max_views: views kept in memory.
+    scene updates per second while an optimisation streams; max_views: views kept in memory;
+    secret: what view tokens are signed with (the web tool's access token; random when None), so
+    a websocket path opens a view only with a token this server handed out.
 
     :attr:`loader` (``(project, pair_id) -> PairScene``) reads a pair from its project; the web
     state sets it, and :attr:`on_reoptimise` (``(project, pair_id) -> job row``).
@@ -59,10 +66,11 @@ class Viewer:
 
     def __init__(self, *, host: str = "127.0.0.1", port: int = 8080, max_points: int = 150_000,
                  flow_vectors: int = 1500, preview_points: int = 8192, live_rate_hz: float = 10.0,
-                 max_views: int = 48) -> None:
+                 max_views: int = 48, secret: str | None = None) -> None:
         self.host, self.requested_port = host, port
         self.max_points, self.flow_vectors, self.preview_points = max_points, flow_vectors, preview_points
         self.live_rate_hz, self.max_views = live_rate_hz, max_views
+        self._secret = (secret or secrets.token_urlsafe(24)).encode()
         self.server = None
         self.loader: Callable[[str, int], PairScene] | None = None
         self.on_reoptimise: Callable[[str, int], dict] | None = None
@@ -114,6 +122,22 @@ class Viewer:
 
     # Views.
 
+    def new_token(self, project: str, pair_id: int) -> str:
+        """A fresh view token for pair ``pair_id`` of ``project``: 12 random characters and 16 of
+        their signature (HMAC-SHA256 with :attr:`_secret` over project, pair and nonce)."""
+        nonce = secrets.token_urlsafe(9)
+        return nonce + self._signature(project, pair_id, nonce)
+
+    def _signature(self, project: str, pair_id: int, nonce: str) -> str:
+        mac = hmac.new(self._secret, f"{project}/{int(pair_id)}/{nonce}".encode(), hashlib.sha256).digest()
+        return base64.urlsafe_b64encode(mac).decode()[:16]
+
+    def token_valid(self, token: str, project: str, pair_id: int) -> bool:
+        """Whether ``token`` is one this server (with this secret) made for that pair."""
+        if not isinstance(token, str) or len(token) != 28 or not TOKEN_PATTERN.fullmatch(token):
+            return False
+        return hmac.compare_digest(token[12:], self._signature(project, pair_id, token[:12]))
+
     def open_view(self, project: str, pair_id: int, *, scene: PairScene | None = None,
                   token: str | None = None) -> View:
         """The view of pair ``pair_id`` for a review page, drawn with ``scene`` (read through
@@ -121,14 +145,11 @@ class Viewer:
         (a reload keeps its display); any other token, or none, opens a new view."""
         view = None
         with self._lock:
-            if token is not None and TOKEN_PATTERN.fullmatch(token):
+            if token is not None and self.token_valid(token, project, pair_id):
                 found = self._views.get(token)
-                if found is not None and found.shows(project, pair_id):
-                    view = found
-                elif found is None:
-                    view = self._add_view(token, project, pair_id)
+                view = found if found is not None else self._add_view(token, project, pair_id)
             if view is None:
-                view = self._add_view(secrets.token_urlsafe(12), project, pair_id)
+                view = self._add_view(self.new_token(project, pair_id), project, pair_id)
             self._views.move_to_end(view.token)
         view.show(scene if scene is not None else self._load(project, pair_id))
         return view
@@ -211,11 +232,14 @@ class Viewer:
                                     "shows its own pair in its own 3D view.")
             return
         project, pair_id, token = parsed
+        if not self.token_valid(token, project, pair_id):  # a path this server never handed out
+            with self._lock:
+                self._lobby.add(client.client_id)
+            client.gui.add_markdown("**This 3D view's address is not valid here** (the server may have been "
+                                    "restarted with another access token): reload the review page.")
+            return
         with self._lock:
             view = self._views.get(token)
-            if view is not None and not view.shows(project, pair_id):
-                view = None
-                token = secrets.token_urlsafe(12)
             fresh = view is None
             if fresh:
                 view = self._add_view(token, project, pair_id)

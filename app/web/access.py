@@ -1,0 +1,141 @@
+"""Who may use the web tool: one secret token, checked on every request.
+
+- The token comes from ``--token`` / ``SFL_TOKEN``, or is made at start when the tool listens on
+  loopback only; binding any other address without one is refused (:func:`check_exposure`).
+- A request carries it as ``Authorization: Bearer TOKEN`` (API clients), as the ``sfl_token``
+  cookie (HttpOnly, SameSite=Strict) that the first visit of ``...?token=TOKEN`` sets (browsers:
+  the URL ``sfl serve`` prints), or as that query parameter. Without it: 401 in the one error
+  shape (API) or a short page saying where the link is (pages).
+- ``Host`` must name this machine's loopback or the address bound (DNS rebinding): 400 otherwise.
+  A server bound to every interface accepts any name and relies on the token.
+- A state-changing request (POST, PUT, PATCH, DELETE) whose ``Origin`` is another site is refused
+  (403) even with the cookie: a cross-site form post or fetch cannot act for the reviewer.
+- The 3D view's websocket (viser, its own port) is gated by the views' own tokens, which only an
+  authorised request gets and which are signed with this token (:mod:`app.web.viewer.server`).
+"""
+
+from __future__ import annotations
+
+import hmac
+import json
+import secrets
+from urllib.parse import parse_qsl, urlencode, urlsplit
+
+COOKIE = "sfl_token"
+"""Name of the cookie holding the token."""
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+"""Host names that are always this machine."""
+UNSAFE_METHODS = ("POST", "PUT", "PATCH", "DELETE")
+
+
+def make_token() -> str:
+    """A fresh random token (32 URL-safe characters)."""
+    return secrets.token_urlsafe(24)
+
+
+def is_loopback(host: str) -> bool:
+    """Whether binding ``host`` keeps the tool on this machine."""
+    return host in LOOPBACK or host.startswith("127.")
+
+
+def check_exposure(host: str, token: str | None) -> None:
+    """``ValueError`` with a sentence when ``host`` is not loopback and no token was given."""
+    if not is_loopback(host) and not token:
+        raise ValueError(
+            f"--host {host} exposes the web tool and the 3D view to the network; give a secret with --token TOKEN "
+            "(or SFL_TOKEN) that every visitor must present, or keep the default --host 127.0.0.1")
+
+
+def allowed_hosts(host: str) -> set[str] | None:
+    """The ``Host`` names accepted for a server bound to ``host`` (None: any, for 0.0.0.0 / ::)."""
+    if host in ("0.0.0.0", "::", ""):
+        return None
+    return {*LOOPBACK, host}
+
+
+def _host_name(value: str) -> str:
+    value = value.strip().lower()
+    if value.startswith("["):  # [::1]:8000
+        return value[1:].split("]", 1)[0]
+    return value.rsplit(":", 1)[0] if value.count(":") == 1 else value
+
+
+class AccessGuard:
+    """ASGI middleware applying the checks of the module docstring to every HTTP request."""
+
+    def __init__(self, app, *, token: str, hosts: set[str] | None) -> None:
+        self.app, self.token, self.hosts = app, token, hosts
+
+    def _valid(self, candidate: str | None) -> bool:
+        return bool(candidate) and hmac.compare_digest(candidate.encode(), self.token.encode())
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
+        path = scope.get("path", "")
+        host = headers.get("host", "")
+        if self.hosts is not None and _host_name(host) not in self.hosts:
+            await _refuse(send, path, 400, f"unknown Host {host[:100]!r}: this server answers to "
+                                           f"{', '.join(sorted(self.hosts))}")
+            return
+        origin = headers.get("origin")
+        if scope["method"] in UNSAFE_METHODS and origin and urlsplit(origin).netloc.lower() != host.lower():
+            await _refuse(send, path, 403, f"a {scope['method']} from another site ({origin[:100]}) is refused")
+            return
+        query = dict(parse_qsl(scope.get("query_string", b"").decode("latin-1")))
+        bearer = headers.get("authorization", "")
+        bearer = bearer[7:].strip() if bearer.lower().startswith("bearer ") else None
+        cookie = _cookie(headers.get("cookie", ""), COOKIE)
+        if self._valid(bearer) or self._valid(cookie):
+            await self.app(scope, receive, send)
+            return
+        if self._valid(query.get("token")):
+            set_cookie = (f"{COOKIE}={self.token}; HttpOnly; SameSite=Strict; Path=/").encode()
+            if scope["method"] == "GET" and not path.startswith("/api"):
+                # A page visited with the token: keep it in the cookie and drop it from the address bar.
+                rest = urlencode([(k, v) for k, v in parse_qsl(scope.get("query_string", b"").decode("latin-1"))
+                                  if k != "token"])
+                await send({"type": "http.response.start", "status": 303, "headers": [
+                    (b"location", (path + ("?" + rest if rest else "")).encode()), (b"set-cookie", set_cookie),
+                    (b"content-length", b"0")]})
+                await send({"type": "http.response.body", "body": b""})
+                return
+
+            async def with_cookie(message) -> None:
+                if message["type"] == "http.response.start":
+                    message = {**message, "headers": [*message.get("headers", []), (b"set-cookie", set_cookie)]}
+                await send(message)
+
+            await self.app(scope, receive, with_cookie)
+            return
+        await _refuse(send, path, 401, "this sfl web tool needs its access token: open the link `sfl serve` printed "
+                                       "(…?token=…), or send Authorization: Bearer TOKEN")
+
+
+def _cookie(header: str, name: str) -> str | None:
+    for part in header.split(";"):
+        key, _, value = part.strip().partition("=")
+        if key == name:
+            return value
+    return None
+
+
+async def _refuse(send, path: str, status: int, message: str) -> None:
+    if path.startswith("/api") or path.startswith("/openapi") or path.startswith("/static"):
+        body = json.dumps({"ok": False, "error": message, "status": status}).encode()
+        kind = b"application/json"
+    else:
+        body = (f"<!doctype html><meta charset='utf-8'><title>sfl</title><p style='font:15px sans-serif;padding:24px'>"
+                f"{_html(message)}</p>").encode()
+        kind = b"text/html; charset=utf-8"
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", kind), (b"content-length", str(len(body)).encode())]})
+    await send({"type": "http.response.body", "body": body})
+
+
+def _html(text: str) -> str:
+    import html
+
+    return html.escape(text)
