@@ -617,3 +617,49 @@ def test_integers_beyond_the_store_names_in_full_and_methods(client):
     schema = client.get("/openapi.json").json()
     responses = schema["paths"]["/api/projects/{project}/pairs/{pair_id}"]["get"]["responses"]
     assert {"400", "404", "405", "422", "503"} <= set(responses)
+
+
+def test_an_acknowledged_review_survives_the_server_killed_right_after(projects):
+    """kill -9 of the server the moment its 201 arrives: the review is in the store. (Against a
+    power cut the store commits with synchronous = FULL, checked here too.)"""
+    import json
+    import os
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import urllib.request
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    code = (f"from app.web.serve import serve; serve([{str(projects / 'demo')!r}], port={port}, viser_port=0, "
+            f"token={TEST_TOKEN!r})")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=Path(__file__).resolve().parents[1])
+    try:
+        deadline = time.monotonic() + 60
+        while "press Ctrl-C" not in proc.stdout.readline():
+            assert time.monotonic() < deadline and proc.poll() is None
+        acknowledged = []
+        for k in range(5):
+            req = urllib.request.Request(
+                f"http://127.0.0.1:{port}/api/projects/demo/pairs/1/reviews", method="POST",
+                data=json.dumps({"decision": "accept" if k % 2 else "reject", "reviewer": f"r{k}"}).encode(),
+                headers={"Authorization": f"Bearer {TEST_TOKEN}", "Content-Type": "application/json"})
+            with urllib.request.urlopen(req) as res:
+                assert res.status == 201
+                acknowledged.append(json.load(res)["review"]["id"])
+        os.kill(proc.pid, signal.SIGKILL)  # right after the last 201
+        proc.wait(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    with Store.open(projects / "demo") as store:
+        kept = {r["id"] for r in store.reviews.select(1)}
+        assert set(acknowledged) <= kept and store.integrity_check() == "ok"
+        assert store.db.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+        reviews = store.reviews.select(1)
+        assert [r["id"] for r in reviews] == sorted((r["id"] for r in reviews), reverse=True)
+        times = [r["created_at"] for r in reviews]
+        assert times == sorted(times, reverse=True)  # id order and time order agree

@@ -11,6 +11,15 @@ the writer, and every write is one short ``BEGIN IMMEDIATE`` transaction (:meth:
 so concurrent writers queue on the busy timeout instead of deadlocking. Batch runs take a row in
 ``jobs``; a second ``sfl label`` on the same project is refused while the first is alive, and the
 pairs of a run that died (``kill -9``, power cut) are put back where they were by the next run.
+
+Durability: ``PRAGMA synchronous = FULL`` in WAL mode, so every commit is fsynced to the WAL before
+it returns: a review, edit or fit the tool has acknowledged survives a power cut, not only a
+crash of the process (``NORMAL`` would keep it through a crash but may lose the last commits when
+the machine loses power). Writes are small and few (one transaction per review or pair), so the
+fsync per commit costs little. The WAL is checkpointed into ``project.db`` automatically once it
+holds :data:`WAL_AUTOCHECKPOINT` pages (4 KiB each), and truncated when a store is closed after a
+checkpoint, so it stays a few megabytes. Times recorded by a write are taken inside its
+transaction, so their order is the commit order (``latest wins`` is one order).
 """
 
 from __future__ import annotations
@@ -41,6 +50,10 @@ from .label_sets import LabelSetTable
 from .pairs import PairTable
 from .reviews import ReviewTable
 from .schema import SCHEMA_VERSION, ensure_schema, schema_version
+
+
+WAL_AUTOCHECKPOINT = 1000
+"""Pages (4 KiB) the WAL may hold before SQLite checkpoints it into the database."""
 
 DB_NAME = "project.db"
 
@@ -132,7 +145,8 @@ class Store:
                 )
             if db.journal_mode != "wal":
                 db.enable_wal()
-            db.execute("PRAGMA synchronous = NORMAL")
+            db.execute("PRAGMA synchronous = FULL")
+            db.execute(f"PRAGMA wal_autocheckpoint = {WAL_AUTOCHECKPOINT}")
             ensure_schema(db)
         except sqlite3.Error as exc:
             raise (sqlite_error(exc, "opening the project", db_path)
