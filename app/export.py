@@ -127,11 +127,17 @@ def write_npz(path: Path, arrays: dict) -> None:
 
 
 def write_npy(path: Path, array) -> None:
-    """``np.save`` without pickle (the .npy format is deterministic)."""
+    """``np.save`` without pickle (the .npy format is deterministic). The bytes are built in memory
+    and written with one ``write``: numpy writing straight to a file on a full disk says only
+    "N requested and M written", with no errno, where a plain write says ENOSPC."""
+    import io
+
     import numpy as np
 
+    buf = io.BytesIO()
+    np.lib.format.write_array(buf, np.asanyarray(array), allow_pickle=False)
     with open(path, "wb") as f:
-        np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
+        f.write(buf.getbuffer())
 
 
 def _is_sfl_export(path: Path) -> bool:

@@ -269,3 +269,32 @@ def test_a_killed_exports_partial_folder_is_listed_then_removed_by_the_next(proj
     res = CliRunner().invoke(app, ["status", str(project.root)])
     assert res.exit_code == 0 and "left by an export that stopped" in res.output and left.name in res.output
     left.rmdir()
+
+
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """A 256 KiB tmpfs (skipped where this machine cannot mount one)."""
+    import subprocess
+
+    where = tmp_path / "tiny"
+    where.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(where)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", str(where)], capture_output=True)
+
+
+def test_a_full_disk_during_a_kitti_sf_export_says_disk_full(project, tiny_disk):
+    import numpy as np
+
+    from app.export import write_npy
+
+    with pytest.raises(OSError) as full:  # numpy alone would say "N requested and M written", no errno
+        write_npy(tiny_disk / "big.npy", np.zeros((100_000, 3), np.float32))
+    assert full.value.errno == errno.ENOSPC
+    (tiny_disk / "big.npy").unlink()
+    with pytest.raises(ExportError, match="disk full while writing the export"):
+        export_project(project, tiny_disk / "kitti", ExportOptions(format="kitti-sf", points=8192, variants=3))
+    assert list(tiny_disk.iterdir()) == []  # the partial folder is gone

@@ -85,7 +85,8 @@ def sqlite_error(exc: sqlite3.Error, doing: str, db_path: Path) -> StoreError | 
     text = str(exc).lower()
     if name.startswith(("SQLITE_BUSY", "SQLITE_LOCKED")) or "locked" in text:
         return StoreBusy(f"{db_path} stayed locked by another writer while {doing}; try again in a moment")
-    if name.startswith("SQLITE_FULL") or "disk is full" in text:
+    if name.startswith("SQLITE_FULL") or "disk is full" in text or (
+            name.startswith("SQLITE_IOERR") or "disk i/o error" in text) and disk_nearly_full(Path(db_path).parent):
         return DiskFullError(f"disk full while {doing} ({db_path}): free some space and run the command again")
     if name.startswith(("SQLITE_READONLY", "SQLITE_PERM", "SQLITE_CANTOPEN")) or "readonly" in text:
         return StorePermissionError(f"cannot write {db_path} while {doing}: the project folder is not writable")
@@ -128,3 +129,17 @@ def pid_alive(pid: int) -> bool:
     except PermissionError:  # it exists, as another user's
         return True
     return True
+
+
+FULL_DISK_BYTES = 1 << 20
+"""Free space (bytes) under which a failing SQLite call is taken as the disk being full."""
+
+
+def disk_nearly_full(folder) -> bool:
+    """Whether the disk holding ``folder`` has less than :data:`FULL_DISK_BYTES` free."""
+    import shutil
+
+    try:
+        return shutil.disk_usage(folder).free < FULL_DISK_BYTES
+    except OSError:
+        return False

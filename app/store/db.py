@@ -33,6 +33,7 @@ from sqlite_utils import Database
 
 from app import projects as _projects
 from app.errors import (
+    DiskFullError,
     InvalidProjectPath,
     ProjectExists,
     ProjectNotFound,
@@ -41,7 +42,7 @@ from app.errors import (
     os_error,
 )
 
-from .base import software_version, sqlite_error, utc_now
+from .base import disk_nearly_full, software_version, sqlite_error, utc_now
 from .exports import ExportTable
 from .fits import FITS_DIR, FitTable
 from .frames import FrameTable
@@ -66,9 +67,11 @@ class Store:
     block. One Store is used by one thread at a time; open one per thread or request.
     """
 
-    def __init__(self, root: Path, db: Database) -> None:
+    def __init__(self, root: Path, db: Database, *, read_only: bool = False) -> None:
         self.root = Path(root)
         self.db = db
+        self.read_only = read_only
+        """Opened read-only because its disk is full (:meth:`write` refuses, saying so)."""
         self.frames = FrameTable(self)
         self.pairs = PairTable(self)
         self.fits = FitTable(self)
@@ -149,9 +152,33 @@ class Store:
             db.execute(f"PRAGMA wal_autocheckpoint = {WAL_AUTOCHECKPOINT}")
             ensure_schema(db)
         except sqlite3.Error as exc:
+            if not create and disk_nearly_full(root):
+                return cls._open_on_full_disk(root, exc)
             raise (sqlite_error(exc, "opening the project", db_path)
                    or StoreError(f"{db_path} is not a readable sfl project database ({exc})")) from None
         return cls(root, db)
+
+    @classmethod
+    def _open_on_full_disk(cls, root: Path, exc: sqlite3.Error) -> "Store":
+        """Open for reading only on a full disk (SQLite cannot create the WAL's shared-memory
+        file there): ``immutable`` reads the database file as it is, which is the whole database
+        when no WAL is left over. Otherwise :class:`DiskFullError`."""
+        db_path = root / DB_NAME
+        full = DiskFullError(f"the disk holding {root} is full, so {db_path} cannot be opened ({exc}); the "
+                             "database is not damaged: free some space and run the command again")
+        wal = root / f"{DB_NAME}-wal"
+        if wal.exists() and wal.stat().st_size > 0:
+            raise full from None
+        try:
+            conn = sqlite3.connect(db_path.resolve().as_uri() + "?mode=ro&immutable=1", uri=True,
+                                   check_same_thread=False)
+            db = Database(conn, execute_plugins=False)
+            if schema_version(db) != SCHEMA_VERSION:
+                conn.close()
+                raise full
+        except sqlite3.Error:
+            raise full from None
+        return cls(root, db, read_only=True)
 
     def close(self) -> None:
         """Close the database connection."""
@@ -176,6 +203,9 @@ class Store:
         :class:`DiskFullError` and :class:`StorePermissionError`.
         """
         assert not self.db.conn.in_transaction, "Store.write() blocks do not nest"
+        if self.read_only:
+            raise DiskFullError(f"the disk holding {self.root} is full: this project can be read but not changed; "
+                                "free some space and run the command again")
         try:
             self.db.execute("BEGIN IMMEDIATE")
         except sqlite3.OperationalError as exc:
