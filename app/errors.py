@@ -116,6 +116,11 @@ class SchemaTooNew(StoreError):
     """The project was written by a newer sfl whose schema this version does not know."""
 
 
+class StoreIOError(StoreError):
+    """The project database's files could not be read or written (deleted or moved under a running
+    tool, a failing disk)."""
+
+
 class DiskFullError(StoreError, OSError):
     """A write failed because the disk (or quota) is full."""
 
@@ -153,6 +158,7 @@ ERROR_TABLE: tuple[tuple[type[BaseException], int, int], ...] = (
     (ExportError, 1, 409),
     (DiskFullError, 1, 507),
     (StoreBusy, 1, 503),
+    (StoreIOError, 1, 503),
     (StorePermissionError, 1, 403),
     (ValueError, 2, 422),
     (OverflowError, 2, 422),

@@ -663,3 +663,25 @@ def test_an_acknowledged_review_survives_the_server_killed_right_after(projects)
         assert [r["id"] for r in reviews] == sorted((r["id"] for r in reviews), reverse=True)
         times = [r["created_at"] for r in reviews]
         assert times == sorted(times, reverse=True)  # id order and time order agree
+
+
+def test_a_wal_deleted_under_the_running_server_gets_a_503_naming_the_database(projects):
+    import os
+
+    root = projects / "demo"
+    held = Store.open(root)  # a long-lived connection, as a running label job holds one
+    held.summary()
+    try:
+        with api_client(_app(projects, viewer=False)) as c:
+            acknowledged = [c.post("/api/projects/demo/pairs/1/reviews", json={"decision": "accept", "reviewer": f"r{k}"})
+                            .json()["review"]["id"] for k in range(10)]
+            assert (root / "project.db-wal").stat().st_size > 0
+            os.remove(root / "project.db-wal")
+            for res in (c.post("/api/projects/demo/pairs/1/reviews", json={"decision": "reject", "reviewer": "x"}),
+                        c.get("/api/projects/demo/reviews"), c.get("/api/projects/demo")):
+                assert res.status_code == 503, res.text
+                assert "project.db could not be read or written" in res.json()["error"]
+    finally:
+        held.close()  # its open handle on the deleted WAL checkpoints what it holds
+    with Store.open(root) as store:
+        assert set(acknowledged) <= {r["id"] for r in store.reviews.select(1)} and store.integrity_check() == "ok"

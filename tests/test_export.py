@@ -298,3 +298,43 @@ def test_a_full_disk_during_a_kitti_sf_export_says_disk_full(project, tiny_disk)
     with pytest.raises(ExportError, match="disk full while writing the export"):
         export_project(project, tiny_disk / "kitti", ExportOptions(format="kitti-sf", points=8192, variants=3))
     assert list(tiny_disk.iterdir()) == []  # the partial folder is gone
+
+
+def test_kill_9_mid_export_leaves_an_interrupted_job_and_a_partial_the_next_export_removes(tmp_path):
+    """sfl export killed (SIGKILL) while it writes: its job reads as interrupted at once, sfl status
+    lists the partial folder, the next export removes it and finishes."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from web_helpers import make_project
+
+    root = make_project(tmp_path / "projects", "demo", n_pairs=3, labelled=3)
+    out = root / "exports" / "big"
+    cmd = [sys.executable, "-m", "app.cli", "export", str(root), str(out), "--all", "--variants", "100",
+           "--points", "all"]
+    proc = subprocess.Popen(cmd, cwd=Path(__file__).resolve().parents[1], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, start_new_session=True)
+    deadline = time.monotonic() + 120
+    try:
+        while True:  # until it has written some samples into its hidden partial folder
+            parts = list(out.parent.glob(".big.partial-*")) if out.parent.is_dir() else []
+            if parts and len(list(parts[0].iterdir())) >= 5:
+                break
+            assert proc.poll() is None, proc.stderr.read().decode()
+            assert time.monotonic() < deadline, "the export wrote nothing"
+            time.sleep(0.05)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert not out.exists()
+    with Store.open(root) as store:
+        job = store.jobs.select(limit=1)[0]
+        assert job["kind"] == "export" and job["state"] == "interrupted"
+    status = CliRunner().invoke(app, ["status", str(root)])
+    assert "left by an export that stopped" in status.output and ".big.partial-" in status.output
+    with Store.open(root) as store:
+        export_project(store, root / "exports" / "small", ExportOptions(points=256, approved_only=False))
+    assert not list(out.parent.glob(".big.partial-*")) and (root / "exports" / "small" / "manifest.json").is_file()

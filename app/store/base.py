@@ -10,7 +10,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterable
 
-from app.errors import DiskFullError, StoreBusy, StoreError, StorePermissionError
+from app.errors import DiskFullError, StoreBusy, StoreError, StoreIOError, StorePermissionError
 
 if TYPE_CHECKING:
     from sqlite_utils import Database
@@ -90,6 +90,9 @@ def sqlite_error(exc: sqlite3.Error, doing: str, db_path: Path) -> StoreError | 
         return DiskFullError(f"disk full while {doing} ({db_path}): free some space and run the command again")
     if name.startswith(("SQLITE_READONLY", "SQLITE_PERM", "SQLITE_CANTOPEN")) or "readonly" in text:
         return StorePermissionError(f"cannot write {db_path} while {doing}: the project folder is not writable")
+    if name.startswith("SQLITE_IOERR") or "disk i/o error" in text:
+        return StoreIOError(f"{db_path} could not be read or written while {doing} ({exc}): its files may have been "
+                            "deleted or moved under the running tool; nothing more was recorded, restart the tool")
     return None
 
 
