@@ -82,6 +82,7 @@ def _project(project: str, *, as_json: bool = False) -> Iterator["Store"]:
             yield store
 
 
+USERS_HELP = "Reviewer accounts: a file of 'TOKEN NAME' lines; decisions and edits carry the logged-in reviewer's name."
 TOKEN_HELP = ("Access secret every visitor must present (16+ URL-safe characters; default: a fresh one, printed in "
               "the URL; required with a --host other than loopback).")
 
@@ -165,6 +166,7 @@ def demo(
     port: int = typer.Option(8000, "--port", min=1, max=65535, help="Port of the web pages and the JSON API."),
     viser_port: int = typer.Option(8080, "--viser-port", min=0, max=65535, help="Port of the 3D viewer (0 = any free port)."),
     token: Optional[str] = typer.Option(None, "--token", envvar="SFL_TOKEN", help=TOKEN_HELP),
+    users: Optional[Path] = typer.Option(None, "--users", help=USERS_HELP),
 ) -> None:
     """Create the demo project (synthetic pairs with exact ground truth, imported and auto-labelled)
     and serve it in the web tool, printing the URL of its project page."""
@@ -176,16 +178,18 @@ def demo(
     typer.echo(summary)
     if no_serve:
         return
-    _serve([project], host=host, port=port, viser_port=viser_port, open_browser=False, token=token)
+    _serve([project], host=host, port=port, viser_port=viser_port, open_browser=False, token=token, users=users)
 
 
-def _serve(paths, *, host: str, port: int, viser_port: int, open_browser: bool, token: str | None = None) -> None:
+def _serve(paths, *, host: str, port: int, viser_port: int, open_browser: bool, token: str | None = None,
+           users: Path | None = None) -> None:
     from app.projects import resolve_project_arg
     from app.web.serve import serve as run_server
 
     with _errors_end_in_one_line():
         roots = [resolve_project_arg(str(p)) for p in paths]
-        run_server(roots, host=host, port=port, viser_port=viser_port, open_browser=open_browser, token=token)
+        run_server(roots, host=host, port=port, viser_port=viser_port, open_browser=open_browser, token=token,
+                   users_file=users)
 
 
 @app.command()
@@ -196,10 +200,12 @@ def serve(
     viser_port: int = typer.Option(8080, "--viser-port", min=0, max=65535, help="Port of the 3D viewer (0 = any free port)."),
     open_browser: bool = typer.Option(False, "--open", help="Open the project page in a browser."),
     token: Optional[str] = typer.Option(None, "--token", envvar="SFL_TOKEN", help=TOKEN_HELP),
+    users: Optional[Path] = typer.Option(None, "--users", help=USERS_HELP),
 ) -> None:
     """Serve projects in the web labelling and inspection tool (pages, JSON API under /api, 3D
     viewer), every request checked for the access token in the printed URL."""
-    _serve(projects or [], host=host, port=port, viser_port=viser_port, open_browser=open_browser, token=token)
+    _serve(projects or [], host=host, port=port, viser_port=viser_port, open_browser=open_browser, token=token,
+           users=users)
 
 
 @app.command()

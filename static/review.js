@@ -246,6 +246,13 @@ function onKey(e) {
   document.getElementById("back").href = `/projects/${encodeURIComponent(project)}`;
   document.getElementById("back").textContent = project;
   document.getElementById("reviewer").value = localStorage.getItem("sfl-reviewer") || "";
+  try { // a reviewer account (--users): decisions and edits carry its name
+    const { user } = await api("GET", "/api/whoami");
+    if (user) {
+      const field = document.getElementById("reviewer");
+      field.value = user; field.readOnly = true; field.title = "you are logged in as this reviewer";
+    }
+  } catch (e) { /* an older server: keep the typed name */ }
   document.getElementById("accept").addEventListener("click", () => decide("accept"));
   document.getElementById("reject").addEventListener("click", () => decide("reject"));
   document.getElementById("next").addEventListener("click", goNext);

@@ -83,3 +83,33 @@ def test_a_network_address_needs_a_token(projects, tmp_path):
         assert c.get("/api/projects").status_code == 200  # any name reaches it; the token still guards it
     with pytest.raises(ValueError):
         Settings(token="short")
+
+
+def test_reviewer_accounts_record_who_is_logged_in(projects, tmp_path):
+    from app.store import Store
+    from app.web.access import load_users
+
+    users = tmp_path / "users.txt"
+    users.write_text("# reviewers\nann-token-0123456789 Ann Lee\n\nbob-token-0123456789 Bob\n")
+    assert load_users(users) == {"ann-token-0123456789": "Ann Lee", "bob-token-0123456789": "Bob"}
+    for text, says in (("short Ann\n", "line 1: a token"), ("ann-token-0123456789\n", "line 1: give the reviewer"),
+                       ("ann-token-0123456789 A\nann-token-0123456789 B\n", "line 2: this token is already")):
+        bad = tmp_path / "bad.txt"
+        bad.write_text(text)
+        with pytest.raises(ValueError, match=says):
+            load_users(bad)
+    app = create_app(Settings(projects_dir=projects, host="0.0.0.0", viewer=False, users_file=users))  # no --token
+    with TestClient(app, base_url="http://127.0.0.1") as c:
+        ann = {"Authorization": "Bearer ann-token-0123456789"}
+        assert c.get("/api/whoami", headers=ann).json() == {"user": "Ann Lee"}
+        assert c.get("/api/projects").status_code == 401
+        res = c.post("/api/projects/demo/pairs/1/reviews", headers=ann, json={"decision": "reject", "reviewer": "Mallory"})
+        assert res.status_code == 201 and res.json()["review"]["reviewer"] == "Ann Lee"  # the login, not the field
+        res = c.post("/api/projects/demo/pairs/1/reviews", headers={"Authorization": "Bearer bob-token-0123456789"},
+                     json={"decision": "reject"})
+        assert res.status_code == 201 and res.json()["review"]["reviewer"] == "Bob"
+    with Store.open(projects / "demo") as store:
+        assert [r["reviewer"] for r in store.reviews.select(1)][:2] == ["Bob", "Ann Lee"]
+    with api_client(create_app(Settings(projects_dir=projects, viewer=False, token=TEST_TOKEN))) as c:
+        assert c.get("/api/whoami").json() == {"user": None}  # the tool's own token names nobody
+        assert "reviewer" in c.post("/api/projects/demo/pairs/1/reviews", json={"decision": "reject"}).json()["error"]

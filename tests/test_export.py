@@ -271,22 +271,8 @@ def test_a_killed_exports_partial_folder_is_listed_then_removed_by_the_next(proj
     left.rmdir()
 
 
-@pytest.fixture
-def tiny_disk(tmp_path):
-    """A 256 KiB tmpfs (skipped where this machine cannot mount one)."""
-    import subprocess
-
-    where = tmp_path / "tiny"
-    where.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(where)], capture_output=True).returncode:
-        pytest.skip("cannot mount a tmpfs here (needs root)")
-    try:
-        yield where
-    finally:
-        subprocess.run(["umount", str(where)], capture_output=True)
-
-
-def test_a_full_disk_during_a_kitti_sf_export_says_disk_full(project, tiny_disk):
+def test_a_full_disk_during_a_kitti_sf_export_says_disk_full(project, small_disk):
+    tiny_disk = small_disk(256)
     import numpy as np
 
     from app.export import write_npy

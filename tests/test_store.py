@@ -485,39 +485,33 @@ def test_a_run_whose_process_died_reads_as_interrupted_and_its_pairs_come_back(t
         assert report.recovered == 1 and store.pairs.get(1)["status"] == "labelled"
 
 
-def test_on_a_full_disk_reads_work_and_writes_say_disk_full(tmp_path):
+def test_on_a_full_disk_reads_work_and_writes_say_disk_full(tmp_path, small_disk):
     from sfl_core.io import save_pair
     from sfl_core.synthetic import simulate_pair
 
     from app.errors import DiskFullError
     from app.importer import import_source
 
-    disk = tmp_path / "disk"
-    disk.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)], capture_output=True).returncode:
-        pytest.skip("cannot mount a tmpfs here (needs root)")
-    try:
-        data = tmp_path / "data"
-        data.mkdir()
-        save_pair(data / "pair_000.npz", simulate_pair("tiny", seed=1).pair)
-        with Store.create(disk / "p") as store:
-            import_source(store, data, "pairs", preset="fast")
-        try:  # fill the disk to the last block
-            with open(disk / "filler", "wb", buffering=0) as f:
-                while True:
-                    f.write(b"\0" * 4096)
-        except OSError:
-            pass
-        with Store.open(disk / "p") as store:
-            assert store.read_only and store.summary()["pairs"] == 1  # reading works
-            with pytest.raises(DiskFullError, match="disk holding .* is full"):
-                store.reviews.add([1], "reject", reviewer="x")
-        res = CliRunner().invoke(app, ["status", str(disk / "p")])
-        assert res.exit_code == 0 and "pairs 1" in res.output and "not a readable" not in res.output
-        res = CliRunner().invoke(app, ["review", str(disk / "p"), "1", "reject"])
-        assert res.exit_code == 1 and "is full" in res.output
-        (disk / "filler").unlink()
-        with Store.open(disk / "p") as store:
-            assert not store.read_only and store.reviews.add([1], "reject", reviewer="x")
-    finally:
-        subprocess.run(["umount", str(disk)], capture_output=True)
+    disk = small_disk(1024)
+    data = tmp_path / "data"
+    data.mkdir()
+    save_pair(data / "pair_000.npz", simulate_pair("tiny", seed=1).pair)
+    with Store.create(disk / "p") as store:
+        import_source(store, data, "pairs", preset="fast")
+    try:  # fill the disk to the last block
+        with open(disk / "filler", "wb", buffering=0) as f:
+            while True:
+                f.write(b"\0" * 4096)
+    except OSError:
+        pass
+    with Store.open(disk / "p") as store:
+        assert store.read_only and store.summary()["pairs"] == 1  # reading works
+        with pytest.raises(DiskFullError, match="disk holding .* is full"):
+            store.reviews.add([1], "reject", reviewer="x")
+    res = CliRunner().invoke(app, ["status", str(disk / "p")])
+    assert res.exit_code == 0 and "pairs 1" in res.output and "not a readable" not in res.output
+    res = CliRunner().invoke(app, ["review", str(disk / "p"), "1", "reject"])
+    assert res.exit_code == 1 and "is full" in res.output
+    (disk / "filler").unlink()
+    with Store.open(disk / "p") as store:
+        assert not store.read_only and store.reviews.add([1], "reject", reviewer="x")

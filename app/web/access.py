@@ -12,6 +12,9 @@
   (403) even with the cookie: a cross-site form post or fetch cannot act for the reviewer.
 - The 3D view's websocket (viser, its own port) is gated by the views' own tokens, which only an
   authorised request gets and which are signed with this token (:mod:`app.web.viewer.server`).
+- Reviewer accounts (``--users FILE``, :func:`load_users`): each reviewer has a token of their own;
+  a request with one is that reviewer's (``request.state.sfl_user``), and their decisions and edits
+  are recorded under that name whatever the page's name field says.
 """
 
 from __future__ import annotations
@@ -28,6 +31,36 @@ LOOPBACK = ("127.0.0.1", "localhost", "::1")
 UNSAFE_METHODS = ("POST", "PUT", "PATCH", "DELETE")
 
 
+def load_users(path) -> dict[str, str]:
+    """``{token: reviewer name}`` from a users file: one ``TOKEN NAME`` per line (the name may
+    have spaces; blank lines and ``#`` comments are skipped). ``ValueError`` naming the file and
+    line for a short or repeated token or a missing name."""
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as exc:
+        raise ValueError(f"cannot read the users file {path}: {exc.strerror or exc}") from None
+    users: dict[str, str] = {}
+    for n, line in enumerate(lines, 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        token, _, name = line.partition(" ")
+        name = name.strip()
+        if len(token) < 16 or not all(c.isalnum() or c in "._~-" for c in token):
+            raise ValueError(f"{path} line {n}: a token is 16 or more letters, digits, '.', '_', '~' or '-'")
+        if not name or len(name) > 100:
+            raise ValueError(f"{path} line {n}: give the reviewer's name (1-100 characters) after the token")
+        if token in users:
+            raise ValueError(f"{path} line {n}: this token is already {users[token]!r}'s")
+        users[token] = name
+    if not users:
+        raise ValueError(f"{path} names no reviewer (one 'TOKEN NAME' per line)")
+    return users
+
+
 def make_token() -> str:
     """A fresh random token (32 URL-safe characters)."""
     return secrets.token_urlsafe(24)
@@ -38,9 +71,10 @@ def is_loopback(host: str) -> bool:
     return host in LOOPBACK or host.startswith("127.")
 
 
-def check_exposure(host: str, token: str | None) -> None:
-    """``ValueError`` with a sentence when ``host`` is not loopback and no token was given."""
-    if not is_loopback(host) and not token:
+def check_exposure(host: str, token: str | None, users: dict | None = None) -> None:
+    """``ValueError`` with a sentence when ``host`` is not loopback and no token (nor reviewer
+    accounts) was given."""
+    if not is_loopback(host) and not token and not users:
         raise ValueError(
             f"--host {host} exposes the web tool and the 3D view to the network; give a secret with --token TOKEN "
             "(or SFL_TOKEN) that every visitor must present, or keep the default --host 127.0.0.1")
@@ -63,11 +97,20 @@ def _host_name(value: str) -> str:
 class AccessGuard:
     """ASGI middleware applying the checks of the module docstring to every HTTP request."""
 
-    def __init__(self, app, *, token: str, hosts: set[str] | None) -> None:
-        self.app, self.token, self.hosts = app, token, hosts
+    def __init__(self, app, *, token: str | None, hosts: set[str] | None, users: dict[str, str] | None = None) -> None:
+        self.app, self.hosts = app, hosts
+        self.tokens: dict[str, str | None] = dict(users or {})
+        if token:
+            self.tokens[token] = None  # the tool's own token: no reviewer name attached
 
-    def _valid(self, candidate: str | None) -> bool:
-        return bool(candidate) and hmac.compare_digest(candidate.encode(), self.token.encode())
+    def _match(self, candidate: str | None) -> tuple[bool, str | None]:
+        """Whether ``candidate`` is a known token, and whose (None: the tool's own)."""
+        found, user = False, None
+        if candidate:
+            for token, name in self.tokens.items():  # every one compared, in constant time each
+                if hmac.compare_digest(candidate.encode(), token.encode()):
+                    found, user = True, name
+        return found, user
 
     async def __call__(self, scope, receive, send) -> None:
         if scope["type"] != "http":
@@ -88,11 +131,15 @@ class AccessGuard:
         bearer = headers.get("authorization", "")
         bearer = bearer[7:].strip() if bearer.lower().startswith("bearer ") else None
         cookie = _cookie(headers.get("cookie", ""), COOKIE)
-        if self._valid(bearer) or self._valid(cookie):
-            await self.app(scope, receive, send)
-            return
-        if self._valid(query.get("token")):
-            set_cookie = (f"{COOKIE}={self.token}; HttpOnly; SameSite=Strict; Path=/").encode()
+        for candidate in (bearer, cookie):
+            ok, user = self._match(candidate)
+            if ok:
+                await self.app(_as_user(scope, user), receive, send)
+                return
+        ok, user = self._match(query.get("token"))
+        if ok:
+            scope = _as_user(scope, user)
+            set_cookie = (f"{COOKIE}={query['token']}; HttpOnly; SameSite=Strict; Path=/").encode()
             if scope["method"] == "GET" and not path.startswith("/api"):
                 # A page visited with the token: keep it in the cookie and drop it from the address bar.
                 rest = urlencode([(k, v) for k, v in parse_qsl(scope.get("query_string", b"").decode("latin-1"))
@@ -112,6 +159,11 @@ class AccessGuard:
             return
         await _refuse(send, path, 401, "this sfl web tool needs its access token: open the link `sfl serve` printed "
                                        "(…?token=…), or send Authorization: Bearer TOKEN")
+
+
+def _as_user(scope, user: str | None):
+    """The request scope with the reviewer it comes from (``request.state.sfl_user``)."""
+    return {**scope, "state": {**scope.get("state", {}), "sfl_user": user}}
 
 
 def _cookie(header: str, name: str) -> str | None:

@@ -6,12 +6,12 @@ from __future__ import annotations
 
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
 from fastapi.staticfiles import StaticFiles
 
 from app.store import software_version
 
-from .access import AccessGuard, allowed_hosts, check_exposure, make_token
+from .access import AccessGuard, allowed_hosts, check_exposure, load_users, make_token
 from .routes import ROUTERS
 from .routes.errors import install_error_handlers
 from .routes.pages import STATIC_DIR
@@ -26,12 +26,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     :func:`app.web.serve.serve`.
     """
     settings = settings or Settings()
-    check_exposure(settings.host, settings.token)
-    token = settings.token or make_token()
+    users = load_users(settings.users_file) if settings.users_file is not None else None
+    check_exposure(settings.host, settings.token, users)
+    token = settings.token or (None if users else make_token())
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        state = WebState(settings, token=token)
+        state = WebState(settings, token=token or next(iter(users)))
         state.start()
         app.state.web = state
         try:
@@ -45,6 +46,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for router in ROUTERS:
         app.include_router(router)
 
+    @app.get("/api/whoami", tags=["health"])
+    def read_whoami(request: Request) -> dict:
+        """``{"user": name}``: the reviewer whose token this request carries (None for the tool's own
+        token); the pages fill the reviewer name with it."""
+        return {"user": getattr(request.state, "sfl_user", None)}
+
     @app.get("/api/health", tags=["health"])
     def read_health() -> dict:
         """``{"ok": true, "version", "viewer_port"}`` (viewer_port None when the viewer is off)."""
@@ -54,7 +61,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     app.add_middleware(HeadAsGet)
-    app.add_middleware(AccessGuard, token=token, hosts=allowed_hosts(settings.host))
+    app.add_middleware(AccessGuard, token=token, hosts=allowed_hosts(settings.host), users=users)
     app.state.access_token = token
     return app
 

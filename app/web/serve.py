@@ -46,6 +46,7 @@ def serve(
     open_browser: bool = False,
     projects_dir: str | Path | None = None,
     token: str | None = None,
+    users_file: str | Path | None = None,
 ) -> None:
     """Serve ``project_paths`` (project folders; others under ``projects_dir`` are served too) until
     Ctrl-C, printing the URL of the first project's page (the project list when none is given)
@@ -53,7 +54,9 @@ def serve(
 
     Runs uvicorn with one worker and no reload: a second copy would start a second viewer.
     token: the access secret (:mod:`app.web.access`); None makes a fresh one, which only a
-    loopback ``host`` allows. The printed URL carries it (``?token=...``).
+    loopback ``host`` allows. The printed URL carries it (``?token=...``). users_file: reviewer
+    accounts (``TOKEN NAME`` lines); with it and no ``token`` the printed URL has no token: each
+    reviewer adds their own.
     Raises :class:`~app.store.ProjectNotFound` for a folder that is not a project and
     :class:`~app.store.InvalidArgument` for a busy port or a network address without a token.
     """
@@ -66,19 +69,21 @@ def serve(
     for p in paths:
         if not (p / DB_NAME).is_file():
             raise ProjectNotFound(p)
-    from .access import check_exposure, is_loopback, make_token
+    from .access import check_exposure, is_loopback, load_users, make_token
 
     try:
-        check_exposure(host, token)
+        users = load_users(users_file) if users_file is not None else None
+        check_exposure(host, token, users)
     except ValueError as exc:
         raise InvalidArgument(str(exc)) from None
     check_port_free(host, port)
-    token = token or make_token()
+    token = token or (None if users else make_token())
     extra = {} if projects_dir is None else {"projects_dir": Path(projects_dir)}
-    settings = Settings(host=host, port=port, viser_port=viser_port, project_paths=tuple(paths), token=token, **extra)
+    settings = Settings(host=host, port=port, viser_port=viser_port, project_paths=tuple(paths), token=token,
+                        users_file=None if users_file is None else Path(users_file), **extra)
     app = create_app(settings)
     first = paths[0].resolve().name if paths else None
-    page = f"{project_url(host, port, first)}?token={token}"
+    page = f"{project_url(host, port, first)}?token={token if token else 'YOUR-TOKEN'}"
     network = None
     if host in ("0.0.0.0", "::", ""):
         network = page.replace("://127.0.0.1:", f"://{socket.gethostname()}:", 1)
@@ -92,6 +97,8 @@ def serve(
                 return
             viewer = app.state.web.viewer
             print(f"sfl web tool: {page}", flush=True)
+            if users:
+                print(f"reviewer accounts: {len(users)} (each reviewer opens the link with their own token)", flush=True)
             if network and network != page:
                 print(f"from the network: {network}", flush=True)
             if viewer is not None:

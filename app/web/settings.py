@@ -54,4 +54,7 @@ class Settings(BaseSettings):
     """Most scene updates per second while an optimisation streams to the viewer."""
     token: str | None = Field(None, min_length=16, max_length=200, pattern=r"^[A-Za-z0-9._~-]+$")
     """The secret every request must carry (:mod:`app.web.access`); None: a fresh one is made at
-    start, which only a loopback ``host`` allows."""
+    start, which only a loopback ``host`` allows (unless ``users_file`` gives reviewer accounts)."""
+    users_file: Path | None = None
+    """Reviewer accounts: a file of ``TOKEN NAME`` lines; a request with one of those tokens is that
+    reviewer's, and their decisions and edits carry that name."""

@@ -30,3 +30,20 @@ def get_store(
 
 StateDep = Annotated[WebState, Depends(get_state)]
 StoreDep = Annotated[Store, Depends(get_store)]
+
+
+def get_user(request: Request) -> str | None:
+    """The reviewer whose token the request carries (``--users``), or None."""
+    return getattr(request.state, "sfl_user", None)
+
+
+UserDep = Annotated[str | None, Depends(get_user)]
+
+
+def who(user: str | None, given: str | None, what: str = "reviewer") -> str:
+    """The name a decision or edit is recorded under: the logged-in reviewer's, else the one
+    given (``ValueError`` when there is neither)."""
+    name = user or (given or "").strip()
+    if not name:
+        raise ValueError(f"a {what} name is needed (the field {what!r})")
+    return name

@@ -10,7 +10,7 @@ from fastapi import APIRouter, Path, Query
 
 from app.store import SORT_KEYS, PairFilter
 
-from .deps import StateDep, StoreDep
+from .deps import StateDep, StoreDep, UserDep, who
 from .errors import ERROR_RESPONSES
 from .schemas import FitEdit, NextPair, OpenView, PairPage
 
@@ -89,13 +89,13 @@ def read_pair_boxes(store: StoreDep, pair_id: PairId) -> dict:
 
 
 @router.post("/{pair_id}/edits", status_code=201)
-def create_edit(store: StoreDep, state: StateDep, project: str, pair_id: PairId, body: FitEdit) -> dict:
+def create_edit(store: StoreDep, state: StateDep, user: UserDep, project: str, pair_id: PairId, body: FitEdit) -> dict:
     """Save a reviewer's corrections of the current fit as a new revision (origin ``edited``, the
     base as its parent, the operations as its edit log; flow, quality and metrics recomputed):
     ``{"fit", "pair"}``. 409 when ``base_fit_id`` is not the current fit any more; 422 for a bad
     operation (nothing saved)."""
     from app.editing import edit_pair
 
-    fit = edit_pair(store, pair_id, base_fit_id=body.base_fit_id, ops=body.ops, author=body.author)
+    fit = edit_pair(store, pair_id, base_fit_id=body.base_fit_id, ops=body.ops, author=who(user, body.author, "author"))
     state.refresh_views(project, pair_id)
     return {"fit": fit, "pair": store.pairs.get(pair_id)}

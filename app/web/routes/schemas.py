@@ -86,7 +86,8 @@ class ReviewCreate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     decision: Literal["accept", "reject"]
-    reviewer: str = Field(..., min_length=1, max_length=100, description="who decided")
+    reviewer: str | None = Field(None, max_length=100, description="who decided (ignored for a logged-in reviewer, "
+                                                                  "whose own name is recorded)")
     note: str = Field("", max_length=4000)
     fit_id: int | None = Field(None, ge=1, le=MAX_ROW_ID, description="the fit the reviewer judged; 409 when the pair's "
                                                        "current fit is another one (re-labelled since)")
@@ -97,7 +98,8 @@ class BulkReviewCreate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     decision: Literal["accept", "reject"]
-    reviewer: str = Field(..., min_length=1, max_length=100, description="who decided")
+    reviewer: str | None = Field(None, max_length=100, description="who decided (ignored for a logged-in reviewer, "
+                                                                  "whose own name is recorded)")
     note: str = Field("", max_length=4000)
     pair_ids: list[RowId] = Field(..., min_length=1, max_length=100_000)
 
@@ -201,7 +203,7 @@ class FitEdit(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     base_fit_id: int = Field(..., ge=1, le=MAX_ROW_ID, description="the revision edited; 409 when it is no longer current")
-    author: str = Field(..., min_length=1, max_length=100)
+    author: str | None = Field(None, max_length=100, description="who edited (a logged-in reviewer's own name wins)")
     ops: list[dict[str, Any]] = Field(..., min_length=1, max_length=1000, description=(
         "operations in order: {op: set_motion, box, dx, dy, dyaw} (per frame, relative to the ego motion), "
         "{op: set_box, box, x, y, z, length, width, height, yaw} (any subset, source frame), "
@@ -245,7 +247,7 @@ class DraftSave(BaseModel):
     """Who saves a view's edits as a new revision."""
 
     model_config = ConfigDict(extra="forbid")
-    author: str = Field(..., min_length=1, max_length=100)
+    author: str | None = Field(None, max_length=100, description="who edited (a logged-in reviewer's own name wins)")
 
 
 class FocusBox(BaseModel):

@@ -7,7 +7,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Path
 
-from .deps import StateDep
+from .deps import StateDep, UserDep, who
 from .errors import ERROR_RESPONSES
 from .schemas import DisplayUpdate, DraftOps, DraftSave, FocusBox, SelectBox
 
@@ -82,7 +82,7 @@ def discard_draft(state: StateDep, view: ViewToken) -> dict:
 
 
 @router.post("/views/{view}/draft/save", status_code=201)
-def save_draft(state: StateDep, view: ViewToken, body: DraftSave) -> dict:
+def save_draft(state: StateDep, user: UserDep, view: ViewToken, body: DraftSave) -> dict:
     """Save the view's edits as a new revision of its pair (``POST .../pairs/{id}/edits`` with the
     draft's base fit and operations): ``{"fit", "pair"}``; every view of the pair then shows it.
     409 when the pair got another fit since the edits began; 422 without edits."""
@@ -94,7 +94,8 @@ def save_draft(state: StateDep, view: ViewToken, body: DraftSave) -> dict:
         if draft is None or not draft.summary()["n_ops"]:
             raise ValueError("there are no unsaved edits to save")
         with state.open_store(v.project) as store:
-            fit = edit_pair(store, v.pair_id, base_fit_id=draft.base_fit_id, ops=draft.ops, author=body.author)
+            fit = edit_pair(store, v.pair_id, base_fit_id=draft.base_fit_id, ops=draft.ops,
+                            author=who(user, body.author, "author"))
             pair = store.pairs.get(v.pair_id)
         v.draft = None
     state.refresh_views(v.project, v.pair_id)
