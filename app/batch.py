@@ -41,7 +41,8 @@ class LabelReport:
 
     total: pairs this run set out to label; done / failed: results recorded; requeued: pairs put
     back untouched (interrupted, disk full); recovered: pairs an earlier run left in flight when its
-    process died, put back before this one started; skipped: requested pairs left alone (not
+    process died, put back before this one started; left: pairs to do that ``limit`` left for a
+    later run; skipped: requested pairs left alone (not
     pending, no ``--redo``); failures: ``[{"pair_id", "error"}]``; state: the job's final state.
     """
 
@@ -54,6 +55,7 @@ class LabelReport:
     failed: int = 0
     requeued: int = 0
     recovered: int = 0
+    left: int = 0
     skipped: list[int] = field(default_factory=list)
     failures: list[dict] = field(default_factory=list)
     state: str = "done"
@@ -81,6 +83,7 @@ def label_project(
     threads: int = 1,
     executor: Executor | None = None,
     on_progress: Callable[[dict], None] | None = None,
+    limit: int | None = None,
 ) -> LabelReport:
     """Label the pending pairs of ``store`` (or ``pair_ids``; ``redo`` relabels labelled ones too).
 
@@ -89,7 +92,8 @@ def label_project(
     scheduler: a Dask scheduler address or ``distributed.Client``; threads: torch threads per task;
     executor: use this ``concurrent.futures.Executor`` instead of starting one (not closed here).
     on_progress: called after each recorded result with ``{"total", "done", "failed", "pair_id",
-    "ok", "error"}`` and once at the start with ``pair_id`` None.
+    "ok", "error"}`` and once at the start with ``pair_id`` None. limit: label at most this many of
+    them (the lowest ids first); the report's ``left`` counts the rest.
 
     A failed pair is recorded and the batch goes on. Disk-full or permission failures stop the
     run (raised as :class:`DiskFullError` / :class:`StorePermissionError` after the pairs in flight
@@ -102,7 +106,9 @@ def label_project(
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise InvalidArgument(f"--threads must be a positive integer, got {threads!r}")
     check_engine(engine)
-    params = {"preset": preset, "workers": workers, "pairs": pair_ids, "redo": redo, "engine": engine,
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
+        raise InvalidArgument(f"--limit must be a positive integer, got {limit!r}")
+    params = {"preset": preset, "workers": workers, "pairs": pair_ids, "redo": redo, "engine": engine, "limit": limit,
               "scheduler": scheduler if isinstance(scheduler, str) else None, "threads": threads}
     report = LabelReport(project=store.name, job_id=None, engine=engine, workers=workers)
     job = store.jobs.start("label", params)
@@ -110,6 +116,8 @@ def label_project(
     report.recovered = int(job.get("recovered", 0))
     try:
         todo, report.skipped = store.pairs.to_label(pair_ids=pair_ids, redo=redo)
+        if limit is not None:
+            todo, report.left = todo[:max(0, int(limit))], max(0, len(todo) - int(limit))
         report.total = len(todo)
         store.jobs.update(job_id, total=report.total)
         if not todo:

@@ -265,6 +265,7 @@ def label(
     workers: int = typer.Option(_default_workers(), "-j", "--workers", min=1, max=MAX_WORKERS, help="Worker processes (or local Dask workers)."),
     pairs: Optional[str] = typer.Option(None, "--pairs", help="Only these pair ids, e.g. 3,5,10-20."),
     redo: bool = typer.Option(False, "--redo", help="Label again pairs that already have a fit."),
+    limit: Optional[int] = typer.Option(None, "--limit", min=1, max=MAX_COUNT, help="Label at most N pairs (lowest ids first); a later run does the rest."),
     engine: str = typer.Option("process", "--engine", help="process (local pool), dask, or inline (this process)."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address, e.g. tcp://HOST:8786."),
     threads: int = typer.Option(1, "--threads", min=1, max=MAX_WORKERS, help="torch threads per task."),
@@ -287,7 +288,7 @@ def label(
     try:
         with _project(project, as_json=as_json) as store, progress_bar("label", enabled=not as_json) as bar:
             report = label_project(store, preset=preset, workers=workers, pair_ids=ids, redo=redo, engine=engine,
-                                   scheduler=scheduler, threads=threads, on_progress=bar)
+                                   scheduler=scheduler, threads=threads, on_progress=bar, limit=limit)
     except KeyboardInterrupt:
         _fail("interrupted; finished pairs are kept, rerun `sfl label` to resume", 130, as_json=as_json)
     finally:
@@ -303,7 +304,8 @@ def label(
                                                           "use --redo)" if r.skipped else ""))
         return
     typer.echo(f"labelled {r.done} of {r.total} pairs in {r.seconds:.1f} s ({r.pairs_per_s:.2f} pairs/s, "
-               f"{r.workers} {r.engine} worker{'s' if r.workers != 1 else ''}); {r.failed} failed")
+               f"{r.workers} {r.engine} worker{'s' if r.workers != 1 else ''}); {r.failed} failed"
+               + (f"; {r.left} left for a later run (--limit)" if r.left else ""))
     for f in r.failures[:20]:
         typer.echo(f"  pair {f['pair_id']}: {f['error']}")
 
@@ -432,11 +434,15 @@ def pairs(
     if as_json:
         _emit("pairs", {"project": store.name, "total": total, "offset": offset, "limit": limit, "pairs": rows})
         return
-    out = [f"{'id':>6}  {'name':<24} {'frames':<34} {'status':<10} {'preset':<11} {'quality':>8} {'EPE3D':>8} "
+    # Columns as wide as their longest entry: names and frames are never cut.
+    wn = max([4] + [len(r["name"]) for r in rows])
+    wf = max([6] + [len(f"{r['frame1']} -> {r['frame2']}") for r in rows])
+    wp = max([6] + [len(r["preset"] or "") for r in rows])
+    out = [f"{'id':>6}  {'name':<{wn}} {'frames':<{wf}} {'status':<10} {'preset':<{wp}} {'quality':>8} {'EPE3D':>8} "
            f"{'mDyn':>7}  error"]
     for r in rows:
         frames = f"{r['frame1']} -> {r['frame2']}"
-        out.append(f"{r['id']:>6}  {r['name'][:24]:<24} {frames[:34]:<34} {r['status']:<10} {r['preset'][:11]:<11} "
+        out.append(f"{r['id']:>6}  {r['name']:<{wn}} {frames:<{wf}} {r['status']:<10} {(r['preset'] or ''):<{wp}} "
                    f"{_fmt(r['quality']):>8} {_fmt(r['epe3d']):>8} {_fmt(r['mdyn']):>7}  {(r['error'] or '')[:80]}")
     out.append(f"{len(rows)} of {total} pairs" + (f" (status {', '.join(status)})" if status else ""))
     typer.echo("\n".join(out))

@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 
 from app.batch import label_project
 from app.cli import app
-from app.errors import DiskFullError, ProjectBusy
+from app.errors import DiskFullError, InvalidArgument, ProjectBusy
 from app.importer import import_source
 from app.labelling import LabelTask, label_pair
 from app.store import PairFilter, Store
@@ -239,3 +239,23 @@ def test_kill_9_mid_batch_loses_only_pairs_in_flight(tmp_path, pair_dir):
     jobs = store.jobs.select()
     assert jobs[-1]["state"] == "interrupted" and jobs[0]["state"] == "done"
     assert store.integrity_check() == "ok"
+
+
+def test_limit_labels_the_first_n_and_leaves_the_rest_for_later(tmp_path, pair_dir):
+    store = _project(tmp_path, pair_dir, n=3)
+    res = runner.invoke(app, ["label", str(store.root), "--engine", "inline", "--limit", "2"])
+    assert res.exit_code == 0 and "labelled 2 of 2 pairs" in res.output and "1 left for a later run" in res.output
+    assert store.pairs.status_counts()["labelled"] == 2 and store.pairs.get(3)["status"] == "new"
+    report = label_project(store, engine="inline", limit=5)
+    assert report.total == 1 and report.left == 0 and store.pairs.status_counts()["labelled"] == 3
+    with pytest.raises(InvalidArgument, match="--limit"):
+        label_project(store, engine="inline", limit=0)
+    import shutil
+
+    long_dir = tmp_path / "long"
+    long_dir.mkdir()
+    long_name = "drive_2026_12_17_rear_left_lidar_sweep_000123_to_000124"
+    shutil.copy(sorted(pair_dir.glob("*.npz"))[0], long_dir / f"{long_name}.npz")
+    import_source(store, long_dir, "pairs", preset="fast")
+    res = runner.invoke(app, ["pairs", str(store.root)])
+    assert res.exit_code == 0 and long_name in res.output  # names are never cut

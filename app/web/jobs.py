@@ -173,7 +173,7 @@ class WebJobs:
                 self._pending.remove(run)
 
     def start_label(self, project: str, *, preset: str | None = None, pair_ids: list[int] | None = None,
-                    redo: bool = False) -> dict:
+                    redo: bool = False, limit: int | None = None) -> dict:
         """Start "auto-label pending" (or the given pairs) on project ``project``; its job row."""
         from app.batch import label_project
 
@@ -182,11 +182,12 @@ class WebJobs:
         s = self.state.settings
         with self.state.open_store(project) as store:
             todo, _ = store.pairs.to_label(pair_ids=pair_ids, redo=redo)
+        todo = todo if limit is None else todo[:limit]
 
         def body(run: _Run) -> None:
             with Store.open(run.root) as store:
                 label_project(store, preset=preset, workers=max(1, min(s.label_workers, len(todo) or 1)),
-                              pair_ids=pair_ids, redo=redo, engine=s.label_engine)
+                              pair_ids=pair_ids, redo=redo, engine=s.label_engine, limit=limit)
 
         return self._spawn(project, "label", "label", body)
 

@@ -173,6 +173,7 @@ class LabelJobCreate(BaseModel):
     preset: str | None = Field(None, description="labeller preset for every pair (default: each pair's own)")
     pair_ids: list[RowId] | None = Field(None, min_length=1, max_length=100_000)
     redo: bool = Field(False, description="also relabel pairs that already have a fit")
+    limit: int | None = Field(None, ge=1, le=10**9, description="label at most this many (lowest ids first)")
 
 
 class OptimiseCreate(BaseModel):
