@@ -263,11 +263,17 @@ STALE_PARTIAL_S = 24 * 3600.0
 """A partial export folder of another host untouched this long is taken as abandoned."""
 
 
+def _host_tag() -> str:
+    """This machine's name as partial folders carry it (``-`` separates the parts of the tag)."""
+    import socket
+
+    return socket.gethostname().replace("-", "_")
+
+
 def stale_partials(folder: Path) -> list[Path]:
     """The hidden partial folders in ``folder`` that no running export is writing: those of this
     host whose process is gone, and any untouched for :data:`STALE_PARTIAL_S` (a killed export, a
     crash, a full disk)."""
-    import socket
     import time
 
     from app.store.base import pid_alive
@@ -275,9 +281,9 @@ def stale_partials(folder: Path) -> list[Path]:
     out = []
     if not Path(folder).is_dir():
         return out
-    host = socket.gethostname().replace("-", "_")
+    host = _host_tag()
     for child in Path(folder).iterdir():
-        if not child.name.startswith(".") or ".partial-" not in child.name and ".old-" not in child.name:
+        if not child.name.startswith(".") or (".partial-" not in child.name and ".old-" not in child.name):
             continue
         tag = child.name.split(".partial-", 1)[-1].split("-")
         try:
@@ -293,11 +299,9 @@ def stale_partials(folder: Path) -> list[Path]:
 def _write_export(root: Path, manifest: dict, out: Path, overwrite: bool, on_progress) -> tuple[int, str]:
     """Write every sample and the manifest into a temporary folder, then rename it to ``out``
     (partial folders left by earlier exports that died are removed first)."""
-    import socket
-
     for stale in stale_partials(out.parent):
         shutil.rmtree(stale, ignore_errors=True)
-    tmp = out.parent / f".{out.name}.partial-{socket.gethostname().replace('-', '_')}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp = out.parent / f".{out.name}.partial-{_host_tag()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     doing = f"writing the export to {out}"
     try:
         out.parent.mkdir(parents=True, exist_ok=True)

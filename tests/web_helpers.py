@@ -105,7 +105,6 @@ class ViewerTab:
     def __init__(self, viewer, path: str = "/", timeout: float = 10.0, *, lobby: bool | None = None) -> None:
         self.viewer, self.path, self.timeout = viewer, path, timeout
         self.lobby = path == "/" if lobby is None else lobby
-        self.received = 0
         self.ws = None
         self.client_id = None
 
@@ -140,9 +139,8 @@ class ViewerTab:
 
     def _read(self) -> None:
         try:
-            while True:
+            while True:  # drain what the server sends, as a browser would read it
                 self.ws.recv()
-                self.received += 1
         except Exception:
             return
 

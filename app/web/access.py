@@ -20,7 +20,6 @@
 from __future__ import annotations
 
 import hmac
-import json
 import secrets
 from urllib.parse import parse_qsl, urlencode, urlsplit
 
@@ -120,12 +119,13 @@ class AccessGuard:
         path = scope.get("path", "")
         host = headers.get("host", "")
         if self.hosts is not None and _host_name(host) not in self.hosts:
-            await _refuse(send, path, 400, f"unknown Host {host[:100]!r}: this server answers to "
+            await _refuse(scope, receive, send, 400, f"unknown Host {host[:100]!r}: this server answers to "
                                            f"{', '.join(sorted(self.hosts))}")
             return
         origin = headers.get("origin")
         if scope["method"] in UNSAFE_METHODS and origin and urlsplit(origin).netloc.lower() != host.lower():
-            await _refuse(send, path, 403, f"a {scope['method']} from another site ({origin[:100]}) is refused")
+            await _refuse(scope, receive, send, 403,
+                          f"a {scope['method']} from another site ({origin[:100]}) is refused")
             return
         query = dict(parse_qsl(scope.get("query_string", b"").decode("latin-1")))
         bearer = headers.get("authorization", "")
@@ -157,8 +157,8 @@ class AccessGuard:
 
             await self.app(scope, receive, with_cookie)
             return
-        await _refuse(send, path, 401, "this sfl web tool needs its access token: open the link `sfl serve` printed "
-                                       "(…?token=…), or send Authorization: Bearer TOKEN")
+        await _refuse(scope, receive, send, 401, "this sfl web tool needs its access token: open the link "
+                                                 "`sfl serve` printed (…?token=…), or send Authorization: Bearer TOKEN")
 
 
 def _as_user(scope, user: str | None):
@@ -174,20 +174,18 @@ def _cookie(header: str, name: str) -> str | None:
     return None
 
 
-async def _refuse(send, path: str, status: int, message: str) -> None:
-    if path.startswith("/api") or path.startswith("/openapi") or path.startswith("/static"):
-        body = json.dumps({"ok": False, "error": message, "status": status}).encode()
-        kind = b"application/json"
-    else:
-        body = (f"<!doctype html><meta charset='utf-8'><title>sfl</title><p style='font:15px sans-serif;padding:24px'>"
-                f"{_html(message)}</p>").encode()
-        kind = b"text/html; charset=utf-8"
-    await send({"type": "http.response.start", "status": status,
-                "headers": [(b"content-type", kind), (b"content-length", str(len(body)).encode())]})
-    await send({"type": "http.response.body", "body": body})
-
-
-def _html(text: str) -> str:
+async def _refuse(scope, receive, send, status: int, message: str) -> None:
+    """Answer with the one error shape (API, schema, static files) or a short page."""
     import html
 
-    return html.escape(text)
+    from starlette.responses import HTMLResponse
+
+    from .routes.errors import error_response
+
+    path = scope.get("path", "")
+    if path.startswith(("/api", "/openapi", "/static")):
+        response = error_response(status, message)
+    else:
+        response = HTMLResponse(f"<!doctype html><meta charset='utf-8'><title>sfl</title>"
+                                f"<p style='font:15px sans-serif;padding:24px'>{html.escape(message)}</p>", status)
+    await response(scope, receive, send)

@@ -151,7 +151,7 @@ class Viewer:
             if view is None:
                 view = self._add_view(self.new_token(project, pair_id), project, pair_id)
             self._views.move_to_end(view.token)
-        view.show(scene if scene is not None else self._load(project, pair_id))
+        view.show(scene if scene is not None else self.load(project, pair_id))
         return view
 
     def _add_view(self, token: str, project: str, pair_id: int) -> View:
@@ -164,9 +164,6 @@ class Viewer:
 
     def load(self, project: str, pair_id: int) -> PairScene:
         """Pair ``pair_id`` of ``project`` as :attr:`loader` reads it."""
-        return self._load(project, pair_id)
-
-    def _load(self, project: str, pair_id: int) -> PairScene:
         if self.loader is None:
             raise ValueError("this viewer cannot read pairs (no loader)")
         return self.loader(project, pair_id)
@@ -180,11 +177,6 @@ class Viewer:
             self._views.move_to_end(token)
             return found
 
-    def views(self) -> list[View]:
-        """Every open view, the least recently used first."""
-        with self._lock:
-            return list(self._views.values())
-
     def views_of(self, project: str, pair_id: int) -> list[View]:
         """The open views of pair ``pair_id`` of ``project``."""
         with self._lock:
@@ -196,7 +188,7 @@ class Viewer:
         views = self.views_of(project, pair_id)
         if not views:
             return 0
-        scene = self._load(project, pair_id)
+        scene = self.load(project, pair_id)
         for view in views:
             view.show(scene)
             if message is not None:
@@ -246,7 +238,7 @@ class Viewer:
             self._tab_view[client.client_id] = view
         if fresh:  # a reconnect after a restart, or a view dropped from memory: open it again
             try:
-                view.show(self._load(project, pair_id))
+                view.show(self.load(project, pair_id))
             except Exception as exc:
                 view.fail(str(exc))
         view.attach(Tab(view, client))
@@ -269,7 +261,7 @@ class Viewer:
         session = LiveSession(self, self.live_rate_hz, total_iterations, pair=key)
         self._live[key] = session
         for view in self.views_of(*key):
-            view.live_started(total_iterations)
+            view.live_started()
         return session
 
     def live_of(self, project: str, pair_id: int) -> LiveSession | None:

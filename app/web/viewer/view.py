@@ -53,12 +53,12 @@ class View:
         self.preview_text = ""
         self.opt_text = ""
         self.tabs: dict[int, "Tab"] = {}
-        self.used_at = time.monotonic()
         self.draft: Draft | None = None
         self.selected: int | None = None
         self.version = 0
         """Counts changes of the fit on screen (edits, undo, a new fit): pages poll it."""
         self._tracker = None
+        self._state_cache: tuple | None = None
 
     # Identity.
 
@@ -113,13 +113,11 @@ class View:
         with self.lock:
             tab.build()
             self.tabs[tab.client_id] = tab
-            self.used_at = time.monotonic()
 
     def detach(self, client_id: int) -> None:
         """Forget a tab whose browser left."""
         with self.lock:
             self.tabs.pop(client_id, None)
-            self.used_at = time.monotonic()
 
     def _each_tab(self, fn) -> None:
         live = self.viewer.connected_clients()
@@ -473,11 +471,17 @@ class View:
 
         with self.lock:
             s = self.scene
+            # The review page polls this every second: score the fit once per change of what is on
+            # screen, not once per poll (the box list scans every row of the pair).
+            key = (self.version, self.selected, id(s), id(self.draft))
+            if self._state_cache is not None and self._state_cache[0] == key:
+                return dict(self._state_cache[1])
             out = {"version": self.version, "fit_id": None if s is None else s.fit_id, "selected": self.selected,
                    "draft": None if self.draft is None else self.draft.summary(),
                    "quality": None, "outlier_share": None, "epe": None, "boxes": [], "box": None}
             if s is None or s.fit is None:
-                return out
+                self._state_cache = (key, out)
+                return dict(out)
             fit = s.fit
             report = self._tracker_of().report(fit)
             out["quality"] = _finite_or_none(report.quality)
@@ -495,7 +499,8 @@ class View:
                               "kept": bool(fit.kept[k]), "p_m": float(fit.motion_prob[k]),
                               "motion": {"dx": float(dx), "dy": float(dy), "dyaw": float(yaw)},
                               "n_points": int((fit.point_box == k).sum())}
-            return out
+            self._state_cache = (key, out)
+            return dict(out)
 
     # Re-optimising.
 
@@ -510,7 +515,8 @@ class View:
             return f"**Cannot re-optimise:** {html.escape(str(exc))}"
         return f"Re-optimising pair {self.pair_id} (job {job['id']})."
 
-    def live_started(self, total: int | None) -> None:
+    def live_started(self) -> None:
+        """An optimisation of this view's pair starts streaming: every tab says so."""
         with self.lock:
             self.opt_text = "Optimising..."
             self._each_tab(lambda tab: tab.live_started())
