@@ -25,6 +25,7 @@ from app.executors import ExecutorHandle, check_engine
 from app.labelling import (
     LabelTask,
     PairResult,
+    check_ego_mode,
     check_preset,
     crashed_result,
     label_pair,
@@ -43,7 +44,9 @@ class LabelReport:
     back untouched (interrupted, disk full); recovered: pairs an earlier run left in flight when its
     process died, put back before this one started; left: pairs to do that ``limit`` left for a
     later run; skipped: requested pairs left alone (not
-    pending, no ``--redo``); failures: ``[{"pair_id", "error"}]``; state: the job's final state.
+    pending, no ``--redo``); failures: ``[{"pair_id", "error"}]``; ego_flagged: pairs whose fit's
+    ego motion is far from their poses' (:func:`app.labelling.ego_flag`: for review); state: the
+    job's final state.
     """
 
     project: str
@@ -58,6 +61,7 @@ class LabelReport:
     left: int = 0
     skipped: list[int] = field(default_factory=list)
     failures: list[dict] = field(default_factory=list)
+    ego_flagged: list[int] = field(default_factory=list)
     state: str = "done"
     seconds: float = 0.0
 
@@ -84,6 +88,7 @@ def label_project(
     executor: Executor | None = None,
     on_progress: Callable[[dict], None] | None = None,
     limit: int | None = None,
+    ego_mode: str | None = None,
 ) -> LabelReport:
     """Label the pending pairs of ``store`` (or ``pair_ids``; ``redo`` relabels labelled ones too).
 
@@ -92,8 +97,11 @@ def label_project(
     scheduler: a Dask scheduler address or ``distributed.Client``; threads: torch threads per task;
     executor: use this ``concurrent.futures.Executor`` instead of starting one (not closed here).
     on_progress: called after each recorded result with ``{"total", "done", "failed", "pair_id",
-    "ok", "error"}`` and once at the start with ``pair_id`` None. limit: label at most this many of
-    them (the lowest ids first); the report's ``left`` counts the rest.
+    "ok", "error", "seconds", "elapsed"}`` (seconds: the pair's fit time; elapsed: since the run
+    started, the clock of the report's ``seconds``) and once at the start with ``pair_id`` None. limit: label at most this many of
+    them (the lowest ids first); the report's ``left`` counts the rest. ego_mode: ``estimate``,
+    ``poses`` or ``poses-init`` (None: the preset's, ``poses-init``); a pair without poses is
+    estimated whatever the mode (:func:`app.labelling.label_pair`).
 
     A failed pair is recorded and the batch goes on. Disk-full or permission failures stop the
     run (raised as :class:`DiskFullError` / :class:`StorePermissionError` after the pairs in flight
@@ -106,10 +114,11 @@ def label_project(
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise InvalidArgument(f"--threads must be a positive integer, got {threads!r}")
     check_engine(engine)
+    check_ego_mode(ego_mode)
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
         raise InvalidArgument(f"--limit must be a positive integer, got {limit!r}")
     params = {"preset": preset, "workers": workers, "pairs": pair_ids, "redo": redo, "engine": engine, "limit": limit,
-              "scheduler": scheduler if isinstance(scheduler, str) else None, "threads": threads}
+              "ego_mode": ego_mode, "scheduler": scheduler if isinstance(scheduler, str) else None, "threads": threads}
     report = LabelReport(project=store.name, job_id=None, engine=engine, workers=workers)
     job = store.jobs.start("label", params)
     report.job_id = job_id = job["id"]
@@ -128,7 +137,7 @@ def label_project(
         report.workers = handle.slots
         clean = False
         try:
-            _drive(store, handle, job_id, todo, preset, threads, report, on_progress)
+            _drive(store, handle, job_id, todo, preset, threads, report, on_progress, ego_mode, t0=t0)
             clean = True
         finally:
             handle.close(wait=clean)
@@ -139,15 +148,25 @@ def label_project(
         raise
     finally:
         report.seconds = time.perf_counter() - t0
+    if on_progress is not None:
+        # The last word on the clock the summary uses (after the workers are shut down).
+        on_progress({"total": report.total, "done": report.done, "failed": report.failed, "pair_id": None,
+                     "ok": None, "error": None, "seconds": None, "elapsed": report.seconds})
     return report
 
 
 def _drive(store: Store, handle: ExecutorHandle, job_id: int, todo: list[int], preset: str | None,
-           threads: int, report: LabelReport, on_progress) -> None:
-    def progress(pair_id=None, ok=None, error=None):
+           threads: int, report: LabelReport, on_progress, ego_mode: str | None = None, *,
+           t0: float | None = None) -> None:
+    t0 = time.perf_counter() if t0 is None else t0
+
+    def progress(pair_id=None, ok=None, error=None, seconds=None):
         if on_progress is not None:
+            # elapsed: the run's own clock (the report's ``seconds`` when it ends), so a progress bar's
+            # rate and the summary's pairs/s are one figure; seconds: the pair's fit time.
             on_progress({"total": report.total, "done": report.done, "failed": report.failed,
-                         "pair_id": pair_id, "ok": ok, "error": error})
+                         "pair_id": pair_id, "ok": ok, "error": error, "seconds": seconds,
+                         "elapsed": time.perf_counter() - t0})
 
     queue = deque(todo)
     inflight: dict[Future, tuple[int, int]] = {}
@@ -164,7 +183,8 @@ def _drive(store: Store, handle: ExecutorHandle, job_id: int, todo: list[int], p
                 pid = queue.popleft()
                 source = store.pairs.source(pid)
                 fit = store.fits.begin(pid, job_id=job_id, preset=preset or source.preset)
-                inflight[_submit(handle, LabelTask.for_fit(store, fit, source, threads=threads))] = (pid, fit["id"])
+                task = LabelTask.for_fit(store, fit, source, threads=threads, ego_mode=ego_mode)
+                inflight[_submit(handle, task)] = (pid, fit["id"])
             if not inflight:
                 break
             finished, _ = wait(list(inflight), timeout=HEARTBEAT_S, return_when=FIRST_COMPLETED)
@@ -187,10 +207,12 @@ def _drive(store: Store, handle: ExecutorHandle, job_id: int, todo: list[int], p
                 store.fits.finish(fid, res.to_dict())
                 if res.ok:
                     report.done += 1
+                    if res.ego_flag:
+                        report.ego_flagged.append(pid)
                 else:
                     report.failed += 1
                     report.failures.append({"pair_id": pid, "error": res.error})
-                progress(pid, res.ok, res.error)
+                progress(pid, res.ok, res.error, res.seconds)
             if broken:
                 handle.restart()
     except BaseException:

@@ -158,7 +158,8 @@ def demo(
     pairs: int = typer.Option(5, "--pairs", min=1, max=100, help="Number of synthetic pairs."),
     preset: str = typer.Option("default", "--preset", help="Synthetic scene preset (tiny, default, benchmark)."),
     seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Seed of the first pair; pair k uses seed + k."),
-    label_preset: str = typer.Option("kitti", "--label-preset", help="Labeller preset (kitti, argoverse2, nuscenes, fast)."),
+    label_preset: Optional[str] = typer.Option(None, "--label-preset", help="Labeller preset (kitti, argoverse2, nuscenes, "
+                                                "fast); default: by the data's frame (kitti for the synthetic pairs)."),
     workers: int = typer.Option(min(_default_workers(), 5), "-j", "--workers", min=1, max=MAX_WORKERS, help="Labelling processes."),
     force: bool = typer.Option(False, "--force", help="Rewrite the demo pairs (and so label them again)."),
     no_serve: bool = typer.Option(False, "--no-serve", help="Only create and label the project; do not start the web tool."),
@@ -232,24 +233,40 @@ def init(
 @app.command("import")
 def import_(
     project: str = typer.Argument(..., help="Project folder or name."),
-    source: Path = typer.Argument(..., help="Sequence folder, pair file, or folder of pair files."),
-    format: str = typer.Option(..., "--format", help="kitti, argoverse2, nuscenes, folder or pairs."),
+    source: Path = typer.Argument(..., help="Sequence folder or file, pair file or folder, or a dataset root holding them."),
+    format: str = typer.Option(
+        "auto", "--format",
+        help="auto (from the content; a dataset root is searched), kitti, argoverse2, nuscenes, folder, "
+             "frames-npz (multi-frame .npz, or a folder of them: one sequence each) or pairs.",
+    ),
     step: int = typer.Option(1, "--step", min=1, max=100_000, help="Frame distance of a pair (sequences)."),
     limit: Optional[int] = typer.Option(None, "--limit", min=1, max=MAX_COUNT, help="Import at most N pairs."),
-    preset: Optional[str] = typer.Option(None, "--preset", help="Labeller preset recorded for the new pairs."),
+    preset: Optional[str] = typer.Option(None, "--preset", help="Labeller preset recorded for the new pairs "
+                                         "(default: by the data's frame, see `sfl formats`)."),
+    key: Optional[str] = typer.Option(None, "--key", help="The points array in each .npz scan of a folder "
+                                      "(for files holding several clouds)."),
+    poses: Optional[Path] = typer.Option(None, "--poses", help="Pose file for the sequence (KITTI poses .txt, "
+                                         "AV2 city_SE3_egovehicle.feather); default: the one in the folder."),
+    calib: Optional[Path] = typer.Option(None, "--calib", help="KITTI calibration (Tr velo-to-cam) for KITTI poses."),
     as_json: bool = typer.Option(False, "--json", help="Print the import report as JSON."),
 ) -> None:
     """Register consecutive scans (or pair files) of SOURCE as pairs of PROJECT; idempotent."""
     from app.importer import import_source
 
     with _project(project, as_json=as_json) as store:
-        report = import_source(store, source, format, step=step, limit=limit, preset=preset)
+        report = import_source(store, source, format, step=step, limit=limit, preset=preset, key=key,
+                               poses=poses, calib=calib)
     if as_json:
         _emit("import", report.to_dict())
         return
     r = report
     typer.echo(f"{r.source} ({r.format}) into {r.project}: pairs {r.pairs_added} added, {r.pairs_kept} already there; "
                f"frames {r.frames_added} added, {r.frames_kept} kept, {r.frames_changed} changed; {r.seconds:.2f} s")
+    if len(r.sources) > 1:
+        for u in r.sources:
+            typer.echo(f"  source {u['path']} ({u['format']}): {u['pairs']} pairs, {u['pairs_added']} new")
+    for n in r.notes:
+        typer.echo(f"  note: {n}")
     for f in r.failed:
         typer.echo(f"  failed pair {f['pair_id']} {f['name']}: {f['error']}")
     for s in r.skipped[:20]:
@@ -269,6 +286,9 @@ def label(
     engine: str = typer.Option("process", "--engine", help="process (local pool), dask, or inline (this process)."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address, e.g. tcp://HOST:8786."),
     threads: int = typer.Option(1, "--threads", min=1, max=MAX_WORKERS, help="torch threads per task."),
+    ego: str = typer.Option("poses-init", "--ego", help="Ego motion: estimate (from the scans alone), poses (the "
+                            "poses' ego motion, held fixed) or poses-init (the poses' refined by the labeller); "
+                            "a pair without poses falls back to estimate."),
     as_json: bool = typer.Option(False, "--json", help="Print the run report as JSON (no progress bar)."),
 ) -> None:
     """Auto-label the pending pairs of PROJECT in parallel; failures are recorded, the batch goes on."""
@@ -280,15 +300,26 @@ def label(
         _fail(f"--engine must be process, dask or inline, not {engine!r}", as_json=as_json)
     if scheduler is not None and engine != "dask":
         _fail("--scheduler needs --engine dask", as_json=as_json)
+    from app.store.schema import EGO_MODES
+
+    if ego not in EGO_MODES:
+        _fail(f"--ego must be estimate, poses or poses-init, not {ego!r}", as_json=as_json)
     try:
         ids = parse_ids(pairs) if pairs is not None else None
     except ValueError as exc:
         _fail(f"--pairs: {exc}", as_json=as_json)
     previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
+        fit_times: list[float] = []
         with _project(project, as_json=as_json) as store, progress_bar("label", enabled=not as_json) as bar:
+            def on_progress(event: dict) -> None:
+                if event.get("seconds") is not None:
+                    fit_times.append(float(event["seconds"]))
+                bar(event)
+
             report = label_project(store, preset=preset, workers=workers, pair_ids=ids, redo=redo, engine=engine,
-                                   scheduler=scheduler, threads=threads, on_progress=bar, limit=limit)
+                                   scheduler=scheduler, threads=threads, on_progress=on_progress, limit=limit,
+                                   ego_mode=ego)
     except KeyboardInterrupt:
         _fail("interrupted; finished pairs are kept, rerun `sfl label` to resume", 130, as_json=as_json)
     finally:
@@ -306,8 +337,16 @@ def label(
     typer.echo(f"labelled {r.done} of {r.total} pairs in {r.seconds:.1f} s ({r.pairs_per_s:.2f} pairs/s, "
                f"{r.workers} {r.engine} worker{'s' if r.workers != 1 else ''}); {r.failed} failed"
                + (f"; {r.left} left for a later run (--limit)" if r.left else ""))
+    if fit_times:
+        ordered = sorted(fit_times)
+        typer.echo(f"fit time per pair: median {ordered[len(ordered) // 2]:.1f} s, max {ordered[-1]:.1f} s "
+                   f"(each in its worker; `sfl pairs` lists every pair's)")
     for f in r.failures[:20]:
         typer.echo(f"  pair {f['pair_id']}: {f['error']}")
+    if r.ego_flagged:
+        shown = ", ".join(str(i) for i in r.ego_flagged[:20]) + (" ..." if len(r.ego_flagged) > 20 else "")
+        typer.echo(f"{len(r.ego_flagged)} pair(s) flagged for review, their ego motion far from their poses': "
+                   f"{shown} (see `sfl fits PROJECT PAIR`)")
 
 
 @app.command()
@@ -345,7 +384,7 @@ def export(
     variants: int = typer.Option(1, "--variants", min=1, max=100, help="Augmented samples per pair."),
     augment: str = typer.Option("paper", "--augment", help="Augmentation preset: paper, none or traditional."),
     points: str = typer.Option("8192", "--points", help="Points per sample, or 'all' for every row of the scoring region (0 means all too)."),
-    format: str = typer.Option("npz", "--format", help="npz or kitti-sf."),
+    format: str = typer.Option("npz", "--format", help="npz, kitti-sf (FLOT / HPLFlowNet folders), opensceneflow (OpenSceneFlow HDF5) or av2 (AV2 scene flow feather files)."),
     seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Base seed of the augmentation and sampling."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT when it holds an earlier sfl export."),
     from_manifest: Optional[Path] = typer.Option(None, "--from-manifest", help="Regenerate the export a manifest.json describes."),
@@ -393,7 +432,13 @@ def status(
     if s["mean_quality"] is not None:
         lines.append(f"mean quality {s['mean_quality']:.3f} m (mean distance of the warped source to the target; lower is better)")
     if s["mean_epe3d"] is not None:
-        lines.append(f"mean EPE3D {s['mean_epe3d']:.3f} m ({s['with_gt']} pairs with ground truth)")
+        lines.append(f"mean EPE3D {s['mean_epe3d']:.3f} m (ground truth, {s['with_gt']} pairs)")
+    if s["mean_ego_epe3d"] is not None:
+        lines.append(f"mean ego EPE {s['mean_ego_epe3d']:.3f} m (against ego-motion-only flow, {s['with_ego']} pairs; "
+                     "moving objects are wrong in that flow, so this is not ground-truth EPE)")
+    if s["mean_pseudo_epe3d"] is not None:
+        lines.append(f"mean pseudo EPE {s['mean_pseudo_epe3d']:.3f} m (agreement with someone's pseudo-labels, "
+                     f"{s['with_pseudo']} pairs; not ground truth)")
     if s["challenge"] is not None:
         c = s["challenge"]
         per_class = ", ".join(f"{k} {_fmt(v['dynamic'])}" for k, v in c["classes"].items() if k != "BACKGROUND")
@@ -422,9 +467,13 @@ def pairs(
     desc: bool = typer.Option(False, "--desc", help="Descending (with --sort quality: worst first)."),
     limit: Optional[int] = typer.Option(None, "--limit", min=0, max=MAX_COUNT, help="At most N rows."),
     offset: int = typer.Option(0, "--offset", min=0, max=MAX_COUNT, help="Skip the first N rows."),
+    wide: bool = typer.Option(False, "--wide", help="Also show each pair's two frames."),
     as_json: bool = typer.Option(False, "--json", help="Print the rows as JSON."),
 ) -> None:
-    """One row per pair: id, frames, status, quality, EPE and mDyn when ground truth exists."""
+    """One row per pair: id, name, status, preset, flow kind, quality, EPE against its flow, mDyn, fit time.
+
+    The EPE column is against the pair's own flow, named by the flow column: gt (ground truth),
+    ego (ego-motion-only flow: "ego EPE") or pseudo (someone's pseudo-labels: "pseudo EPE")."""
     from app.store import PairFilter
 
     with _project(project, as_json=as_json) as store:
@@ -434,16 +483,20 @@ def pairs(
     if as_json:
         _emit("pairs", {"project": store.name, "total": total, "offset": offset, "limit": limit, "pairs": rows})
         return
-    # Columns as wide as their longest entry: names and frames are never cut.
+    # Columns as wide as their longest entry: names (and, with --wide, frames) are never cut.
+    flow_names = {"gt": "gt", "ego-only": "ego", "pseudo": "pseudo", "none": "-"}
     wn = max([4] + [len(r["name"]) for r in rows])
-    wf = max([6] + [len(f"{r['frame1']} -> {r['frame2']}") for r in rows])
+    wf = max([6] + [len(f"{r['frame1']} -> {r['frame2']}") for r in rows]) if wide else 0
     wp = max([6] + [len(r["preset"] or "") for r in rows])
-    out = [f"{'id':>6}  {'name':<{wn}} {'frames':<{wf}} {'status':<10} {'preset':<{wp}} {'quality':>8} {'EPE3D':>8} "
-           f"{'mDyn':>7}  error"]
+    head_frames = f" {'frames':<{wf}}" if wide else ""
+    out = [f"{'id':>6}  {'name':<{wn}}{head_frames} {'status':<10} {'preset':<{wp}} {'flow':<6} {'quality':>8} "
+           f"{'EPE':>8} {'mDyn':>7} {'fit s':>6}  error"]
     for r in rows:
-        frames = f"{r['frame1']} -> {r['frame2']}"
-        out.append(f"{r['id']:>6}  {r['name']:<{wn}} {frames:<{wf}} {r['status']:<10} {(r['preset'] or ''):<{wp}} "
-                   f"{_fmt(r['quality']):>8} {_fmt(r['epe3d']):>8} {_fmt(r['mdyn']):>7}  {(r['error'] or '')[:80]}")
+        frames = f" {r['frame1'] + ' -> ' + r['frame2']:<{wf}}" if wide else ""
+        secs = "-" if r["fit_seconds"] is None else f"{r['fit_seconds']:.1f}"
+        out.append(f"{r['id']:>6}  {r['name']:<{wn}}{frames} {r['status']:<10} {(r['preset'] or ''):<{wp}} "
+                   f"{flow_names.get(r['flow_kind'], r['flow_kind']):<6} {_fmt(r['quality']):>8} {_fmt(r['epe3d']):>8} "
+                   f"{_fmt(r['mdyn']):>7} {secs:>6}  {(r['error'] or '')[:80]}")
     out.append(f"{len(rows)} of {total} pairs" + (f" (status {', '.join(status)})" if status else ""))
     typer.echo("\n".join(out))
 
@@ -457,6 +510,8 @@ def inspect(
         help="Frame the file is in: lidar (z up), camera (y down, z forward), or auto (the format's own: "
              "camera for the DDF-loss triple, lidar otherwise).",
     ),
+    key: Optional[str] = typer.Option(None, "--key", help="The array of an .npz to read as the scan "
+                                      "(a file holding several clouds, or frame xyz_K of a recording)."),
 ) -> None:
     """Read a scan, pair or sequence with sfl's readers and print what was found."""
     from app.inspect import describe
@@ -466,7 +521,7 @@ def inspect(
     if frame not in ("auto", "lidar", "camera"):
         _fail(f"--frame must be auto, lidar or camera, not {frame!r}")
     with _errors_end_in_one_line():
-        typer.echo(describe(path, kind=kind, frame=None if frame == "auto" else frame))
+        typer.echo(describe(path, kind=kind, frame=None if frame == "auto" else frame, key=key))
 
 
 @app.command()
@@ -483,18 +538,23 @@ def fits(
     out = [{"id": r["id"], "state": r["state"], "origin": r["origin"], "author": r["author"],
             "parent_fit_id": r["parent_fit_id"], "started_at": r["started_at"], "quality": r["quality"],
             "epe3d": r["epe3d"], "mdyn": r["mdyn"], "n_kept": r["n_kept"], "edit_log": r["edit_log"],
-            "current": r["id"] == current, "accepted": r["id"] in accepted} for r in rows]
+            "current": r["id"] == current, "accepted": r["id"] in accepted, "ego_mode": r["ego_mode"],
+            "ego_dt_m": r["ego_dt_m"], "ego_drot_deg": r["ego_drot_deg"], "ego_flag": r["ego_flag"]} for r in rows]
     if as_json:
         _emit("fits", {"pair_id": pair, "fits": out})
         return
     typer.echo(f"{'fit':>5} {'state':<11} {'origin':<7} {'parent':>6} {'author':<10} {'quality':>8} {'EPE3D':>8} "
-               f"{'mDyn':>7} {'kept':>5}  started")
+               f"{'mDyn':>7} {'kept':>5} {'ego':<10} {'ego dt m':>8} {'deg':>6}  started")
     for r in out:
-        mark = ("*" if r["current"] else " ") + ("A" if r["accepted"] else " ")
+        mark = ("*" if r["current"] else " ") + ("A" if r["accepted"] else " ") + ("!" if r["ego_flag"] else " ")
         typer.echo(f"{r['id']:>5} {r['state']:<11} {r['origin']:<7} {_fmt(r['parent_fit_id'], 'd'):>6} "
                    f"{(r['author'] or '-')[:10]:<10} {_fmt(r['quality']):>8} {_fmt(r['epe3d']):>8} {_fmt(r['mdyn']):>7} "
-                   f"{_fmt(r['n_kept'], 'd'):>5}  {(r['started_at'] or '')[:19]} {mark}")
-    typer.echo("* current revision, A accepted by a reviewer")
+                   f"{_fmt(r['n_kept'], 'd'):>5} {r['ego_mode'] or '-':<10} {_fmt(r['ego_dt_m']):>8} "
+                   f"{_fmt(r['ego_drot_deg'], '.2f'):>6}  {(r['started_at'] or '')[:19]} {mark}")
+    typer.echo("* current revision, A accepted by a reviewer, ! ego motion far from the poses' (review)")
+    for r in out:
+        if r["ego_flag"]:
+            typer.echo(f"  fit {r['id']}: {r['ego_flag']}")
 
 
 @app.command()
@@ -512,10 +572,15 @@ def estimate(
     iters: Optional[int] = typer.Option(None, "--iters", min=0, max=1_000_000, help="Maximum optimiser iterations."),
     seed: Optional[int] = typer.Option(None, "--seed", min=0, max=2**32 - 1, help="Seed of the point sampling."),
     threads: int = typer.Option(1, "--threads", min=1, max=MAX_WORKERS, help="torch threads (batch runs use one per process)."),
+    ego: Optional[str] = typer.Option(None, "--ego", help="estimate, poses or poses-init (default): what a pair "
+                                      "file's ego motion (its poses) is worth; two scans are always estimated."),
 ) -> None:
     """Fit boxes and motions to one pair and write a flow for every row of the source file."""
     from app.estimate import run_estimate
+    from app.store.schema import EGO_MODES
 
+    if ego is not None and ego not in EGO_MODES:
+        _fail(f"--ego must be estimate, poses or poses-init, not {ego!r}")
     if frame not in ("lidar", "camera"):
         _fail(f"--frame must be lidar or camera, not {frame!r}")
     if pair is None and (source is None or target is None):
@@ -525,7 +590,7 @@ def estimate(
     with _errors_end_in_one_line():
         line = run_estimate(
             source=source, target=target, pair=pair, out=out, preset=preset, frame=frame,
-            points=parse_point_count(points, minimum=64), iters=iters, seed=seed, threads=threads,
+            points=parse_point_count(points, minimum=64), iters=iters, seed=seed, threads=threads, ego=ego,
         )
     typer.echo(line)
 

@@ -102,7 +102,7 @@ def run_demo(
     n_pairs: int = 5,
     preset: str = "default",
     seed: int = 0,
-    label_preset: str = "kitti",
+    label_preset: str | None = None,
     workers: int = 2,
     force: bool = False,
     show_progress: bool = True,
@@ -110,7 +110,8 @@ def run_demo(
     """Create (or bring up to date) the demo project and return a printable summary.
 
     The synthetic pairs are written to ``PROJECT/data`` (:func:`write_demo_pairs`), imported with
-    the ``pairs`` format and labelled with ``label_preset`` behind a progress bar. Everything is
+    the ``pairs`` format and labelled with ``label_preset`` (default: the preset the importer records,
+    :func:`sfl_core.io.preset_for`: ``kitti`` for sfl's sensor-frame pairs) behind a progress bar. Everything is
     idempotent: a second run finds the files, the pairs and the fits in place and does no work.
     """
     from app.batch import label_project
@@ -122,7 +123,8 @@ def run_demo(
 
     if preset not in SCENE_PRESETS:
         raise ValueError(f"unknown scene preset {preset!r}; choose one of {', '.join(sorted(SCENE_PRESETS))}")
-    check_preset(label_preset)
+    if label_preset is not None:
+        check_preset(label_preset)
     root = Path(project)
     with Store.create(root, exist_ok=True) as store:
         data_summary = write_demo_pairs(root / "data", n_pairs=n_pairs, preset=preset, seed=seed, force=force,

@@ -42,35 +42,28 @@ def fit_to_camera(fit):
     )
 
 
-SCAN_PRESETS = {"kitti": "kitti", "argoverse2": "argoverse2", "nuscenes": "nuscenes"}
-"""Labeller preset for scans of each format; any other format (npy, PCD, PLY, ...) gets ``kitti``,
-whose settings assume points in the sensor's own frame."""
-
-
 def default_preset(*, source=None, pair=None) -> str:
-    """The labeller preset that fits the input: by scan format for SOURCE, by pair format for --pair.
-
-    Argoverse 2 sweeps are in the vehicle frame with the lidars 1.35 m ahead of and 1.58 m above
-    its origin (the ``argoverse2`` preset); KITTI, nuScenes and generic scans are in the sensor's
-    frame. Unrecognised inputs fall back to ``kitti`` and fail later, at loading, with the reason.
-    """
-    from app.importer import DEFAULT_PRESETS
+    """The labeller preset that fits the input (:func:`sfl_core.io.preset_for`): by scan format
+    for SOURCE, by pair format for --pair. Unrecognised inputs get ``kitti`` and fail later, at
+    loading, with the reason."""
+    from sfl_core.io import preset_for
     from sfl_core.io.pairs import detect_pair_format
     from sfl_core.io.scan import detect_scan_format
 
     try:
-        if pair is not None:
-            return DEFAULT_PRESETS.get(detect_pair_format(pair), "kitti")
-        return SCAN_PRESETS.get(detect_scan_format(source), "kitti")
+        return preset_for(detect_pair_format(pair) if pair is not None else detect_scan_format(source))
     except (ValueError, OSError):
         return "kitti"
 
 
-def run_estimate(*, source, target, pair, out, preset, frame, points, iters, seed, threads) -> str:
+def run_estimate(*, source, target, pair, out, preset, frame, points, iters, seed, threads,
+                 ego: str | None = None) -> str:
     """Load, fit, save; return the one-line summary. Raises ValueError/FileNotFoundError on bad input.
 
     preset: a labeller preset name, or None to pick one from the input's format (:func:`default_preset`).
     points: None (the preset's sample size), a number of points per scan, or ``"all"``.
+    ego: ``estimate``, ``poses`` or ``poses-init`` (None: the preset's); a pair file's ``ego_T``
+    (its poses) is what the last two use, two scans have none and are estimated.
     """
     import torch
 
@@ -83,6 +76,8 @@ def run_estimate(*, source, target, pair, out, preset, frame, points, iters, see
     if preset is None:
         preset = default_preset(source=source, pair=pair)
     cfg = _with_overrides(preset, points=points, iters=iters, seed=seed)
+    if ego is not None:
+        cfg = dataclasses.replace(cfg, ego_mode=ego)
     out = Path(out)
     if out.suffix != ".npz":
         raise ValueError(f"--out must end in .npz, got {out}")
@@ -94,7 +89,7 @@ def run_estimate(*, source, target, pair, out, preset, frame, points, iters, see
     else:
         p = load_pair_from_scans(source, target, frame=frame)
     t0 = time.perf_counter()
-    fit = estimate(p, cfg)
+    fit = estimate(p, cfg, pose_ego=p.ego_T)
     elapsed = time.perf_counter() - t0
     metrics = fit_metrics(p, fit)
     info = dict(fit.info, frame="lidar", load_s=t0 - t_load, source=list(p.source))
@@ -105,8 +100,19 @@ def run_estimate(*, source, target, pair, out, preset, frame, points, iters, see
         fit = fit_to_camera(fit)
     save_fit(out, fit)
     line = (f"{out}: {elapsed:.2f} s, {len(p.pc1)} source rows, {fit.n_kept} of {len(fit.boxes)} boxes kept, "
-            f"{int(fit.dynamic.sum())} dynamic rows, final loss {fit.final_loss:.4f}, preset {preset}")
+            f"{int(fit.dynamic.sum())} dynamic rows, final loss {fit.final_loss:.4f}, preset {preset}"
+            + _ego_words(fit.info.get("ego")))
     return line if metrics is None else line + "\n" + metrics_line(metrics, p.flow_kind)
+
+
+def _ego_words(ego: dict | None) -> str:
+    """``, ego poses-init (0.002 m, 0.01 deg from the poses)``: where the fit's ego motion came from."""
+    if not ego:
+        return ""
+    words = f", ego {ego.get('mode')}"
+    if ego.get("dt_m") is not None:
+        words += f" ({ego['dt_m']:.3f} m, {ego['drot_deg']:.2f} deg from the poses)"
+    return words
 
 
 def metrics_line(m: dict, flow_kind: str) -> str:
@@ -115,8 +121,9 @@ def metrics_line(m: dict, flow_kind: str) -> str:
         v = m.get(key)
         return "-" if v is None else f"{v:.4f}"
 
-    what = "ground truth" if flow_kind == "gt" else f"{flow_kind} flow"
-    parts = [f"against the {what}: EPE3D {f('epe3d')} m", f"AccS {f('acc3d_strict')}", f"AccR {f('acc3d_relax')}"]
+    what, name = {"gt": ("ground truth", "EPE3D"), "ego-only": ("ego-motion-only flow", "ego EPE"),
+                  "pseudo": ("pseudo-labels", "pseudo EPE")}.get(flow_kind, (f"{flow_kind} flow", "EPE"))
+    parts = [f"against the {what}: {name} {f('epe3d')} m", f"AccS {f('acc3d_strict')}", f"AccR {f('acc3d_relax')}"]
     if "epe_dynamic" in m:
         parts.append(f"dynamic EPE {f('epe_dynamic')} m")
     if "mdyn" in m:

@@ -64,27 +64,37 @@ def describe_sequence(seq) -> str:
     from sfl_core.io import consecutive_pairs
 
     pairs, skipped = consecutive_pairs(seq)
-    lines = [f"sequence {seq.root}  format {seq.format}  frames {len(seq)}  pairs {len(pairs)}"]
+    with_pose = sum(ref.pose is not None for ref in seq.frames)
+    lines = [f"sequence {seq.root}  format {seq.format}  frames {len(seq)}  pairs {len(pairs)}  "
+             f"poses {with_pose} of {len(seq)}"]
     for ref in seq.frames[:3]:
-        lines.append(f"  frame {ref.index}: {ref.path}" + (f"  t={ref.timestamp:.3f}" if ref.timestamp is not None else ""))
+        lines.append(f"  frame {ref.index}: {ref.path}" + (f" [{ref.key}]" if ref.key else "")
+                     + (f"  t={ref.timestamp:.3f}" if ref.timestamp is not None else ""))
     if len(seq) > 3:
         lines.append("  ...")
     lines += [f"  not a pair: {getattr(s, 'gap_reason', s)}" for s in skipped[:10]]
+    lines += [f"  note: {n}" for n in seq.notes]
     return "\n".join(lines)
 
 
-def describe(path: str | Path, *, kind: str = "auto", frame: str | None = None) -> str:
+def describe(path: str | Path, *, kind: str = "auto", frame: str | None = None, key: str | None = None) -> str:
     """Load ``path`` as a scan, pair or sequence (``kind``) and return a summary.
 
     frame: the frame the file is in (``None``: the format's own; scans default to lidar).
+    key: the array to read from an ``.npz`` scan (or the frame ``xyz_<k>`` of a multi-frame npz).
     """
     scan_frame = frame or "lidar"
     from sfl_core.errors import ScanFormatError, SequenceError
     from sfl_core.io import is_scan_file, load_pair, load_scan, load_sequence
+    from sfl_core.io.sequence import load_frame, npz_frame_keys
 
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file or folder")
+    if key is not None:
+        if not (path.is_file() and path.name.lower().endswith(".npz")):
+            raise ScanFormatError(path, "--key reads an array of an .npz file, and this is not one")
+        return describe_scan(load_frame(path, format="npz", key=key))
     if kind == "scan":
         return describe_scan(load_scan(path, frame=scan_frame))
     if kind == "pair":
@@ -92,6 +102,8 @@ def describe(path: str | Path, *, kind: str = "auto", frame: str | None = None) 
     if kind == "sequence":
         return describe_sequence(load_sequence(path))
     if path.is_file():
+        if path.suffix == ".npz" and npz_frame_keys(path):
+            return describe_sequence(load_sequence(path, format="frames-npz"))
         if path.suffix == ".npz":
             try:
                 return describe_pair(load_pair(path, frame=frame))
@@ -120,10 +132,16 @@ def formats_table() -> str:
         "  npy / npz   .npy .npz  (N,>=3) arrays; npz by key (points, xyz, pc, ...)",
         "  pcd / ply   .pcd .ply  via open3d",
         "  xyz         .xyz .txt  whitespace columns x y z [intensity]",
-        "sequences (folders): kitti (velodyne/*.bin [+poses.txt, calib.txt, times.txt]),",
-        "  argoverse2 (sensors/lidar/*.feather [+city_SE3_egovehicle.feather]), nuscenes sweeps,",
-        "  any folder of scans (sorted by name), multi-frame npz (xyz_0, xyz_1, ...)",
-        "pairs with ground truth: canonical npz, Argoverse 2 log with flow_labels.feather,",
-        "  ZeroFlow/ICP-Flow demo npz, KITTI derived egoflow npz, DDF-loss .xyz triple (camera frame),",
-        "  3DSFLabelling example folders (pseudo-labels)",
+        "  parquet     .parquet   columns x y z [intensity | i] (pointcloudset part files)",
+        "sequences (sfl import --format ...): kitti (velodyne/*.bin [+poses.txt or poses/*.txt, calib.txt",
+        "  or */calib*.txt, times.txt]), argoverse2 (sensors/lidar/*.feather [+city_SE3_egovehicle.feather,",
+        "  flow_labels.feather]), nuscenes sweeps, folder (any folder of scans of one type, sorted by name;",
+        "  --key picks the array of .npz scans; meta.json timestamps), frames-npz (a multi-frame npz",
+        "  xyz_0, xyz_1, ... [+poses_kitti_3x4], or a folder of them: each file its own sequence)",
+        "pairs: canonical npz (ground truth), Argoverse 2 log with flow_labels.feather (ground truth),",
+        "  ZeroFlow/ICP-Flow demo npz (ground truth), KITTI derived egoflow npz (ego-only flow),",
+        "  DDF-loss .xyz triple (ground truth, camera frame), 3DSFLabelling example folders (pseudo-labels)",
+        "auto (the default): any of these from its content; a dataset root is searched for them",
+        "labeller preset by the data's frame: argoverse2 for AV2 vehicle-frame data (.feather sweeps, AV2",
+        "  logs and pair npz, ZeroFlow export), nuscenes for .pcd.bin sweeps, kitti (sensor frame) otherwise",
     ])

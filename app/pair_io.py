@@ -60,11 +60,15 @@ def read_pair(source: PairSource, *, verify: bool = True):
     :class:`sfl_core.errors.ScanFormatError`) for an unreadable one.
     """
     from sfl_core.errors import ScanFormatError
-    from sfl_core.io import load_pair, load_scan
+    from sfl_core.io import load_pair
+    from sfl_core.io.sequence import load_frame
     from sfl_core.types import ScanPair
 
-    paths = [source.pair_path] if source.kind == "pair-file" else [f.path for f in source.frames]
-    for path, frame in zip(paths, source.frames):
+    if source.kind == "pair-file" and all(f.path == source.pair_path for f in source.frames):
+        checks = [(source.pair_path, source.frames[0])]  # both frames are inside the one pair file
+    else:
+        checks = [(f.path, f) for f in source.frames]  # scan files (an AV2 log's pair: its two sweeps)
+    for path, frame in checks:
         if not os.path.exists(path):
             raise FileNotFoundError(f"scan file {path} is missing (moved or deleted since it was imported)")
         if verify and checksum(path) != frame.checksum:
@@ -82,8 +86,8 @@ def read_pair(source: PairSource, *, verify: bool = True):
         fmt = source.pair_format if source.pair_format not in (None, "unknown") else "auto"
         return read(source.pair_path, lambda: load_pair(source.pair_path, format=fmt))
     f1, f2 = source.frames
-    scan1 = read(f1.path, lambda: load_scan(f1.path, format=f1.format))
-    scan2 = read(f2.path, lambda: load_scan(f2.path, format=f2.format))
+    scan1 = read(f1.path, lambda: load_frame(f1.path, format=f1.format, key=f1.key or None))
+    scan2 = read(f2.path, lambda: load_frame(f2.path, format=f2.format, key=f2.key or None))
     return ScanPair.from_scans(scan1, scan2, name=source.name)
 
 

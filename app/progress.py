@@ -11,7 +11,9 @@ def progress_bar(what: str = "label", unit: str = "pairs", *, enabled: bool = Tr
     """A rich progress bar (count, ``unit``/s, ETA, failures) fed by ``on_progress`` events.
 
     Yields the callback to pass as ``on_progress`` to :func:`app.batch.label_project` or
-    :func:`app.export.export_project` (events with ``total``, ``done`` and optionally ``failed``).
+    :func:`app.export.export_project` (events with ``total``, ``done`` and optionally ``failed``,
+    ``elapsed`` (the run's clock, which the rate is computed on, so it agrees with the summary),
+    and ``pair_id`` with ``seconds``, shown as the last pair's time).
     Disabled, it yields a no-op.
     """
     if not enabled:
@@ -28,12 +30,20 @@ def progress_bar(what: str = "label", unit: str = "pairs", *, enabled: bool = Tr
     from rich.text import Text
 
     class RateColumn(ProgressColumn):
+        """Items over the run's own elapsed time when the events carry it (the figure the run's
+        summary prints), else rich's own estimate."""
+
         def render(self, task) -> Text:
-            speed = task.finished_speed or task.speed
+            elapsed = task.fields.get("elapsed")
+            if elapsed:
+                speed = task.completed / elapsed if task.completed else None
+            else:
+                speed = task.finished_speed or task.speed
             return Text("-- " + unit + "/s" if speed is None else f"{speed:.2f} {unit}/s")
 
     columns = (TextColumn(f"[bold]{what}"), BarColumn(), MofNCompleteColumn(), RateColumn(),
-               TextColumn("ETA"), TimeRemainingColumn(), TextColumn("{task.fields[failed]} failed"))
+               TextColumn("ETA"), TimeRemainingColumn(), TextColumn("{task.fields[failed]} failed"),
+               TextColumn("{task.fields[last]}"))
     state: dict = {}
 
     def update(event: dict) -> None:
@@ -43,9 +53,12 @@ def progress_bar(what: str = "label", unit: str = "pairs", *, enabled: bool = Tr
                 return
             state["bar"] = Progress(*columns, transient=False)
             state["bar"].start()
-            state["task"] = state["bar"].add_task(what, total=event["total"], failed=0)
+            state["task"] = state["bar"].add_task(what, total=event["total"], failed=0, elapsed=None, last="")
+        last = {}
+        if event.get("seconds") is not None and event.get("pair_id") is not None:
+            last["last"] = f"· pair {event['pair_id']} {event['seconds']:.1f} s"
         state["bar"].update(state["task"], total=event["total"], completed=event["done"] + event.get("failed", 0),
-                            failed=event.get("failed", 0))
+                            failed=event.get("failed", 0), elapsed=event.get("elapsed"), **last)
 
     try:
         yield update

@@ -177,7 +177,9 @@ def main() -> None:
         dt = time.perf_counter() - t
         times.append(dt)
         m = scene_flow_metrics(fit.flow, pair.flow, **kw)
-        tag = f"{name}{' (held out)' if held else ''}"
+        # Ego-only flow is right on the static world only: its rows are an "ego EPE", never ground truth.
+        kind_note = {"ego-only": " [ego-only flow: ego EPE]", "pseudo": " [pseudo-labels: pseudo EPE]"}.get(pair.flow_kind, "")
+        tag = f"{name}{' (held out)' if held else ''}{kind_note}"
         if sim is not None:
             kind = name.split()[1]
             tables = (bucketed_epe(fit.flow, pair.flow, pair.classes, ego_flow=ego, mask=mask),

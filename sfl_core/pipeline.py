@@ -1,7 +1,7 @@
 """The one place that knows the order of the labelling steps.
 
     pair -> preprocess                          sfl_core.preprocess
-         -> initial ego                         labeller.ego.estimate_ego
+         -> initial ego (or the poses')         labeller.ego.estimate_ego
          -> anchors (+ residual seeds)          labeller.anchors
          -> optimise                            labeller.optimize.optimize_motion
          -> keep boxes, assign every row        labeller.keep.keep_boxes
@@ -11,13 +11,18 @@
          -> MotionFit
 
 ``estimate(pair, config)`` runs them for one pair and returns a :class:`MotionFit` whose flow is
-defined for every row of the source file.
+defined for every row of the source file. With ``pose_ego`` (the ego motion the scans' poses
+give), ``config.ego_mode`` says what the pose is worth: ignored (``estimate``), held
+(``poses``: no initial search, the optimiser moves only the boxes, no polish) or the start of
+the estimate (``poses-init``); the fit's ``info["ego"]`` records the mode used and how far the
+final ego motion is from the pose.
 """
 
 from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 from functools import partial
 from typing import Any, Callable
 
@@ -27,7 +32,7 @@ from .frames import apply_transform
 from .labeller.anchors import grid_anchors, residual_seeds, segments
 from .labeller.config import LabellerConfig, resolve_labeller_config
 from .labeller.distance import hidden_from_sensor, plane_residual, vertical_fov
-from .labeller.ego import estimate_ego, off_plane_part, polish_ego
+from .labeller.ego import ego_disagreement, estimate_ego, off_plane_part, polish_ego
 from .labeller.fit import MotionFit
 from .labeller.flow import box_transforms, ground_rises, rigid_flow, vertical_offsets
 from .labeller.keep import assign_points, keep_boxes
@@ -35,6 +40,7 @@ from .labeller.movers import find_movers
 from .labeller.optimize import optimize_motion
 from .ops.boxes import bev_iou
 from .ops.knn import NNIndex
+from .ops.so3 import is_rigid
 from .preprocess.pipeline import PreparedPair, preprocess
 from .types import ScanPair
 
@@ -69,6 +75,7 @@ def estimate(
     on_step: Callable[[dict[str, Any]], None] | None = None,
     step_every: int = 10,
     prepared: PreparedPair | None = None,
+    pose_ego: np.ndarray | None = None,
 ) -> MotionFit:
     """Fit boxes and motions to ``pair`` and return the flow of every row of ``pair.pc1``.
 
@@ -77,10 +84,14 @@ def estimate(
     on_step: optional observer, called every ``step_every`` optimiser iterations with the current
     boxes, motion probabilities, ego transform and ego-warped sample (see ``optimize_motion``).
     prepared: reuse an existing preprocessing of this pair (skips that step).
+    pose_ego: (4,4) the ego motion the pair's poses give (source -> target, ``inv(pose2) @
+    pose1``), or None; used as ``config.ego_mode`` says (module docstring). Without it every mode
+    estimates, and ``info["ego"]["note"]`` says so.
     The fit's ``ground1`` is the preprocessing's ground mask of the source, (N,) bool over every
     row of ``pair.pc1``, so callers need not preprocess the pair again to read it.
     """
     cfg = resolve_labeller_config(config)
+    mode, pose_ego, ego_note = _ego_mode(cfg.ego_mode, pose_ego)
     timings: dict[str, float] = {}
     t_all = time.perf_counter()
 
@@ -90,7 +101,11 @@ def estimate(
     timings["preprocess"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    ego0, ego_report = estimate_ego(prep.pc1, prep.pc2, config=cfg.ego, tgt_normals=prep.normals2, index=index)
+    if mode == "poses":
+        ego0, ego_report = pose_ego, {"chosen": "poses"}
+    else:
+        ego0, ego_report = estimate_ego(prep.pc1, prep.pc2, config=cfg.ego, tgt_normals=prep.normals2, index=index,
+                                        prior=pose_ego if mode == "poses-init" else None)
     timings["ego_init"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -126,8 +141,10 @@ def estimate(
         prep.pc1, prep.normals1, prep.pc2, prep.normals2, ego_T0=ego0, anchors=anchors,
         init_motion=motion0, init_logit=logits, config=cfg.optimize, index=index,
         on_step=on_step, step_every=step_every, sensor=tuple(cfg.preprocess.sensor_origin),
-        fov=fov,
+        fov=fov, fix_ego=mode == "poses",
     )
+    if mode == "poses":
+        res = replace(res, ego_T=pose_ego.copy())  # exactly the pose, not its float32 round trip
     timings["optimize"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -190,7 +207,9 @@ def estimate(
     ego_T = res.ego_T
     box_T = box_T.copy()  # the rises below are added in place
     polish_report: dict = {}
-    if cfg.polish.enabled:
+    if mode == "poses":
+        polish_report = {"skipped": "the ego motion is held at the poses'"}
+    elif cfg.polish.enabled:
         static = inside & (point_box < 0)
         if not cfg.polish.with_ground:
             static &= ~ground1
@@ -215,6 +234,11 @@ def estimate(
     remap[np.flatnonzero(keep)] = np.arange(int(keep.sum()))
     point_box = remap[point_box]  # -1 maps to the last slot, which stays -1
 
+    ego_info: dict[str, Any] = {"mode": mode, "requested": cfg.ego_mode, "note": ego_note, "dt_m": None,
+                                "drot_deg": None, "pose_T": None if pose_ego is None else pose_ego.tolist()}
+    if pose_ego is not None:
+        ego_info["dt_m"], ego_info["drot_deg"] = ego_disagreement(pose_ego, ego_T)
+
     return MotionFit(
         ego_T=ego_T, boxes=tight[keep], box_T=box_T[keep], motion_prob=motion_prob[keep], kept=kept[keep],
         box_points=counts[keep].astype(np.int64), point_box=point_box, flow=flow, ground1=ground1,
@@ -226,5 +250,22 @@ def estimate(
             "iterations": res.iterations,
             "alpha": res.alpha, "terms": res.terms, "ego_init": ego_report, "polish": polish_report,
             "ground_z": ground_z, "preprocess_timings": dict(prep.timings), "software": FIT_SOFTWARE,
+            "ego": ego_info,
         },
     )
+
+
+def _ego_mode(requested: str, pose_ego) -> tuple[str, np.ndarray | None, str | None]:
+    """``(mode used, pose ego motion as (4,4) float64 or None, note)`` for ``requested`` mode and
+    the pair's ``pose_ego``: a mode that needs a pose falls back to ``estimate`` without one.
+    ``ValueError`` when ``pose_ego`` is not a rigid (4,4) transform."""
+    if pose_ego is not None:
+        T = np.asarray(pose_ego, dtype=np.float64)
+        if T.shape != (4, 4) or not is_rigid(T, atol=1e-4):
+            raise ValueError(f"pose_ego must be a rigid (4, 4) transform (source -> target), got shape {T.shape}"
+                             + ("" if T.shape != (4, 4) else " with a part that is not a rotation and translation"))
+        pose_ego = T
+    if requested == "estimate" or pose_ego is not None:
+        return requested, pose_ego, None
+    return "estimate", None, (f"ego mode {requested!r} needs a pose ego motion and none was given; "
+                              "estimated from the scans")

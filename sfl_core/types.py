@@ -20,8 +20,12 @@ from .frames import FRAMES, Frame, apply_transform
 
 FlowKind = Literal["gt", "ego-only", "pseudo", "none"]
 FLOW_KINDS: tuple[str, ...] = ("gt", "ego-only", "pseudo", "none")
-GT_FLOW_KINDS: tuple[str, ...] = ("gt", "ego-only")
-"""Flow kinds that score a fit (real ground truth, or ego-motion-only flow)."""
+GT_FLOW_KINDS: tuple[str, ...] = ("gt",)
+"""Flow kinds that are ground truth. Ego-only flow (right on the static world only) and someone
+else's pseudo-labels also score a fit, but as their own figures ("ego EPE", "pseudo EPE"), never
+mixed with ground-truth EPE."""
+REFERENCE_FLOW_KINDS: tuple[str, ...] = ("gt", "ego-only", "pseudo")
+"""Flow kinds a fit is compared with (each reported under its own name)."""
 
 
 def _check_points(name: str, arr: np.ndarray | None, n: int | None = None) -> None:
@@ -182,7 +186,7 @@ class ScanPair:
 
     @property
     def has_gt(self) -> bool:
-        """True when ``flow`` is real ground truth or ego-only flow (usable for scoring)."""
+        """True when ``flow`` is real ground truth (not ego-only flow, not pseudo-labels)."""
         return self.flow is not None and self.flow_kind in GT_FLOW_KINDS
 
     @property

@@ -157,3 +157,142 @@ def test_bad_sources_raise_clear_errors(synth, tmp_path):
     with pytest.raises(ValueError, match="source 'flat': points must have shape"):
         from_fit(fit, pc1[:, :2], name="flat")
     assert from_fit(fit, pc1.astype(np.float64)).points.dtype == np.float32
+
+
+@pytest.fixture(scope="module")
+def export_folder(tmp_path_factory):
+    """An ``sfl export`` (npz) of 2 accepted tiny pairs with oracle fits, 3 variants of 512 rows each."""
+    from web_helpers import make_project
+
+    from app.export import ExportOptions, export_project
+    from app.store import Store
+
+    base = tmp_path_factory.mktemp("dataset-export")
+    root = make_project(base / "projects", n_pairs=2, labelled=2, noise=(0.0,))
+    with Store.open(root) as store:
+        store.reviews.add(store.pairs.ids(), "accept", reviewer="ana")
+        report = export_project(store, base / "out", ExportOptions(variants=3, points=512, seed=7))
+    assert (report.n_pairs, report.n_samples) == (2, 6)
+    return base / "out"
+
+
+def _npz(path) -> dict:
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_an_export_in_exported_mode_serves_its_files_as_written(export_folder):
+    files = sorted(export_folder.glob("*.npz"))
+    ds = AugmentedFlowDataset.from_export(export_folder)
+    assert ds.mode == "exported" and len(ds) == len(files) == 6 and list(ds.files) == files
+    for i, path in enumerate(files):
+        want, s = _npz(path), ds.sample(i)
+        assert s["path"] == path
+        for k in ("pc1", "pc2", "flow", "rows", "dynamic"):
+            np.testing.assert_array_equal(s[k], want[k])
+        pc1, pc2, flow = ds[i]
+        assert torch.equal(pc1, torch.from_numpy(want["pc1"])) and torch.equal(pc2, torch.from_numpy(want["pc2"]))
+        assert torch.equal(flow, torch.from_numpy(want["flow"]))
+        # The item's source is the fit of its own pair, on the exported rows.
+        np.testing.assert_array_equal(ds.source(i).points, want["pc1"])
+        np.testing.assert_array_equal(ds.source(i).fit.point_box, want["point_box"])
+    ds.set_epoch(3)
+    assert torch.equal(ds[4][1], torch.from_numpy(_npz(files[4])["pc2"]))
+    batch = next(iter(DataLoader(ds, batch_size=3)))
+    assert [tuple(t.shape) for t in batch] == [(3, 512, 3)] * 3
+
+    shuffled = AugmentedFlowDataset.from_export(export_folder, shuffle_pc2=True, seed=1)
+    s, want = shuffled.sample(2), _npz(files[2])
+    np.testing.assert_array_equal(s["pc1"], want["pc1"])
+    np.testing.assert_array_equal(s["pc2"], want["pc2"][s["pc2_order"]])
+    assert not np.array_equal(s["pc2_order"], np.arange(512))
+
+
+def test_an_export_in_augment_mode_draws_fresh_labels_from_one_source_per_pair(export_folder):
+    files = sorted(export_folder.glob("*.npz"))
+    ds = AugmentedFlowDataset.from_export(export_folder, mode="augment", seed=3)
+    assert ds.mode == "augment" and len(ds) == 6 and ds.n_points == 512
+    assert len(ds.items) == 2 and ds.config.variants == 3
+    assert ds.source(0) is ds.source(2) is ds.source(4) and ds.source(1) is not ds.source(0)
+    by_pair = {int(_npz(f)["pair_id"]): _npz(f) for f in files}
+    for f in files:  # every variant of a pair holds the same fit on the same rows
+        variant, first = _npz(f), by_pair[int(_npz(f)["pair_id"])]
+        for k in ("pc1", "rows", "point_box", "ego_T", "box_T"):
+            np.testing.assert_array_equal(variant[k], first[k])
+    for i in range(2):
+        exported = by_pair[sorted(by_pair)[i]]
+        s = ds.sample(i)
+        # Rows of the pair's exported sample, moved by a fresh draw of the fit they share.
+        np.testing.assert_array_equal(s["pc1"], exported["pc1"][s["rows"]])
+        np.testing.assert_array_equal(s["flow"], s["pc2"] - s["pc1"])
+        assert not any(np.array_equal(s["pc2"], _npz(f)["pc2"]) for f in files)
+    first = ds[2][1].clone()
+    assert torch.equal(AugmentedFlowDataset.from_export(export_folder, mode="augment", seed=3)[2][1], first)
+    assert not torch.equal(ds[0][1], first)
+    ds.set_epoch(1)
+    assert not torch.equal(ds[2][1], first)
+    ds.set_epoch(0)
+    assert torch.equal(ds[2][1], first)
+
+    longer = AugmentedFlowDataset.from_export(export_folder, mode="augment", n_points=128, length=10, config="none")
+    assert len(longer) == 10 and longer[9][0].shape == (128, 3) and longer.config.name == "none"
+    with pytest.raises(IndexError):
+        longer[10]
+
+
+def test_export_folders_that_cannot_be_read_raise_clear_errors(export_folder, tmp_path):
+    import json
+    import shutil
+
+    from app.export import MANIFEST, MANIFEST_SCHEMA, MANIFEST_VERSION, ExportOptions, export_project
+    from app.store import Store
+    from sfl_core.augment.dataset import EXPORT_MANIFEST, EXPORT_SCHEMA, EXPORT_SCHEMA_VERSION
+
+    assert (EXPORT_MANIFEST, EXPORT_SCHEMA, EXPORT_SCHEMA_VERSION) == (MANIFEST, MANIFEST_SCHEMA, MANIFEST_VERSION)
+
+    def copy(name: str):
+        out = tmp_path / name
+        shutil.copytree(export_folder, out)
+        return out, json.loads((out / "manifest.json").read_text())
+
+    with pytest.raises(FileNotFoundError, match="no such export folder"):
+        AugmentedFlowDataset.from_export(tmp_path / "nowhere")
+    no_manifest, _ = copy("no-manifest")
+    (no_manifest / "manifest.json").unlink()
+    with pytest.raises(FileNotFoundError, match=r"no-manifest/manifest\.json: no such file; .* not an sfl export"):
+        AugmentedFlowDataset.from_export(no_manifest)
+    no_sample, _ = copy("no-sample")
+    victim = sorted(no_sample.glob("*.npz"))[4]
+    victim.unlink()
+    with pytest.raises(FileNotFoundError, match=f"{victim.name}: sample file listed in .*manifest.json is missing"):
+        AugmentedFlowDataset.from_export(no_sample, mode="augment")
+    for name, change, message in (
+        ("schema", {"schema": "other"}, "not an sfl export manifest .schema 'other'"),
+        ("version", {"schema_version": 2}, "export manifest version 2 is not supported .this sfl reads version 1"),
+        ("count", {"samples": "drop-one"}, "lists 5 samples, expected 2 pairs x 3 variants"),
+    ):
+        folder, manifest = copy(name)
+        if change.get("samples") == "drop-one":
+            manifest["samples"] = manifest["samples"][:-1]
+        else:
+            manifest.update(change)
+        (folder / "manifest.json").write_text(json.dumps(manifest))
+        with pytest.raises(ValueError, match=message):
+            AugmentedFlowDataset.from_export(folder)
+    bad_json, _ = copy("bad-json")
+    (bad_json / "manifest.json").write_text("{")
+    with pytest.raises(ValueError, match="bad-json/manifest.json: not a readable JSON manifest"):
+        AugmentedFlowDataset.from_export(bad_json)
+
+    project = next((export_folder.parent / "projects").iterdir())
+    with Store.open(project) as store:
+        export_project(store, tmp_path / "kitti", ExportOptions(format="kitti-sf", points=256))
+    with pytest.raises(ValueError, match="written in format 'kitti-sf'; AugmentedFlowDataset reads 'npz' exports only"):
+        AugmentedFlowDataset.from_export(tmp_path / "kitti")
+
+    with pytest.raises(ValueError, match="mode must be 'exported' or 'augment'"):
+        AugmentedFlowDataset.from_export(export_folder, mode="fresh")
+    with pytest.raises(ValueError, match="n_points, length only apply to mode='augment'"):
+        AugmentedFlowDataset.from_export(export_folder, n_points=128, length=4)
+    with pytest.raises(ValueError, match="length must be a positive integer"):
+        AugmentedFlowDataset.from_export(export_folder, mode="augment", length=0)

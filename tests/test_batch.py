@@ -64,7 +64,10 @@ def test_labelling_records_quality_epe_and_fit_files(tmp_path, pair_dir):
     events = []
     report = label_project(store, engine="inline", on_progress=events.append)
     assert (report.total, report.done, report.failed, report.state) == (3, 3, 0, "done")
-    assert events[0]["pair_id"] is None and events[-1]["done"] == 3 and len(events) == 4
+    assert events[0]["pair_id"] is None and events[-1]["done"] == 3 and len(events) == 5
+    # One rate: the last event carries the run's own clock, the one the summary's pairs/s uses.
+    assert events[-1]["elapsed"] == report.seconds and events[-1]["pair_id"] is None
+    assert all(e["seconds"] > 0 for e in events[1:4]) and [e["elapsed"] for e in events] == sorted(e["elapsed"] for e in events)
 
     rows = store.pairs.select()
     assert [r["status"] for r in rows] == ["labelled"] * 3
@@ -255,7 +258,7 @@ def test_limit_labels_the_first_n_and_leaves_the_rest_for_later(tmp_path, pair_d
     long_dir = tmp_path / "long"
     long_dir.mkdir()
     long_name = "drive_2026_12_17_rear_left_lidar_sweep_000123_to_000124"
-    shutil.copy(sorted(pair_dir.glob("*.npz"))[0], long_dir / f"{long_name}.npz")
+    shutil.copy(sorted(pair_dir.glob("*.npz"))[3], long_dir / f"{long_name}.npz")  # not imported yet
     import_source(store, long_dir, "pairs", preset="fast")
     res = runner.invoke(app, ["pairs", str(store.root)])
     assert res.exit_code == 0 and long_name in res.output  # names are never cut

@@ -229,7 +229,7 @@ def test_estimate_picks_its_preset_from_the_input_format(tmp_path):
     res = runner.invoke(app, ["estimate", str(src), str(tgt), "--out", str(tmp_path / "o.npz"), "--iters", "5",
                               "--points", "512"])
     assert res.exit_code == 0, res.output
-    assert res.output.strip().endswith("preset kitti")
+    assert res.output.strip().endswith("preset kitti, ego estimate")  # two scans have no poses
 
 
 def test_estimate_points_all_fits_every_non_ground_row(tmp_path):

@@ -50,7 +50,8 @@ def test_pair_checks_flow_and_kind():
     with pytest.raises(ValueError, match="proper rotation"):
         ScanPair(pc1=pc1, pc2=pc2, ego_T=bad_T)
     pair = ScanPair(pc1=pc1, pc2=pc2, flow=_pts(6), flow_kind="ego-only", ego_T=np.eye(4))
-    assert pair.has_gt and pair.valid1.all() and pair.valid2.shape == (7,)
+    assert not pair.has_gt and pair.valid1.all() and pair.valid2.shape == (7,)  # ego-only flow is not ground truth
+    assert ScanPair(pc1=pc1, pc2=pc2, flow=_pts(6), flow_kind="gt").has_gt
 
 
 def test_camera_lidar_axes():

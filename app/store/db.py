@@ -264,8 +264,10 @@ class Store:
         """What ``sfl status --json`` prints (see the README's JSON contract).
 
         Keys: ``project``, ``path``, ``db_schema_version``, ``pairs`` (total), ``frames``, ``counts``
-        (by status), ``with_gt``, ``mean_quality`` and ``mean_epe3d`` (over pairs with a current fit;
-        None when none), ``edited`` (pairs whose current fit is a reviewer's edit), ``challenge``
+        (by status), ``with_gt`` / ``with_ego`` / ``with_pseudo`` (pairs by the kind of their flow),
+        ``mean_quality``, ``mean_epe3d`` (ground truth only), ``mean_ego_epe3d`` (against ego-only
+        flow) and ``mean_pseudo_epe3d`` (against pseudo-labels), each over pairs with a current fit,
+        None when none; ``edited`` (pairs whose current fit is a reviewer's edit), ``challenge``
         (the Argoverse 2 challenge metric pooled over the pairs
         that have it, :meth:`PairTable.challenge`, or None), ``mdyn`` (its mean dynamic error, or
         None), ``fits``, ``label_sets``, ``reviews``, ``exports``, ``failed`` (count),
@@ -287,7 +289,10 @@ class Store:
         return {
             "project": info["name"], "path": info["path"], "db_schema_version": info["schema_version"],
             "pairs": agg["pairs"], "frames": n["frames"], "counts": counts, "with_gt": agg["with_gt"],
-            "mean_quality": agg["mean_quality"], "mean_epe3d": agg["mean_epe3d"], "edited": agg["edited"],
+            "with_ego": agg["with_ego"], "with_pseudo": agg["with_pseudo"],
+            "mean_quality": agg["mean_quality"], "mean_epe3d": agg["mean_epe3d"],
+            "mean_ego_epe3d": agg["mean_ego_epe3d"], "mean_pseudo_epe3d": agg["mean_pseudo_epe3d"],
+            "edited": agg["edited"],
             "mdyn": None if challenge is None else challenge["mdyn"], "challenge": challenge,
             "fits": n["fits"],
             "label_sets": n["label_sets"], "reviews": n["reviews"], "exports": n["exports"],

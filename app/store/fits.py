@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from app.errors import ConflictError, FitNotFound, PairNotFound
 
-from .base import Table, finite_or_none, from_json, software_version, to_json, utc_now
+from .base import Table, finite_or_none, from_json, placeholders, software_version, to_json, utc_now
 
 FITS_DIR = "fits"
 """Folder inside a project that holds the fit files (``fits/PAIR/fit_ID.npz``)."""
@@ -25,9 +25,11 @@ class FitTable(Table):
         """Fit row: ``id, pair_id, job_id, state, prev_status, preset, config`` (dict), ``path,
         ground_path`` (relative to the project), ``checksum, final_loss, quality, outlier_share,
         n_boxes, n_kept, n_dynamic, epe3d, mdyn, metrics`` (dict or None), ``seconds, software_version,
-        worker, error, error_detail, started_at, finished_at``, and the revision's ``parent_fit_id``
+        worker, error, error_detail, started_at, finished_at``, the revision's ``parent_fit_id``
         (the pair's fit it replaced), ``origin`` (auto / edited), ``author`` and ``edit_log`` (list
-        or None)."""
+        or None), and where its ego motion came from: ``ego_mode`` (estimate / poses / poses-init),
+        ``ego_dt_m`` / ``ego_drot_deg`` (its disagreement with the pair's poses, metres / degrees;
+        None without poses) and ``ego_flag`` (a sentence when that needs a reviewer's look)."""
         row = self._one("SELECT * FROM fits WHERE id = ?", [int(fit_id)])
         if row is None:
             raise FitNotFound(fit_id)
@@ -38,6 +40,18 @@ class FitTable(Table):
         if self._one("SELECT id FROM pairs WHERE id = ?", [int(pair_id)]) is None:
             raise PairNotFound(pair_id)
         return [_fit_row(r) for r in self._q("SELECT * FROM fits WHERE pair_id = ? ORDER BY id DESC", [int(pair_id)])]
+
+    def ego_of(self, fit_ids) -> dict[int, dict]:
+        """``{fit id: {"ego_mode", "ego_dt_m", "ego_drot_deg", "ego_flag"}}`` of the given fits (a
+        listing's current fits; ids that are None or unknown are left out)."""
+        ids = sorted({int(i) for i in fit_ids if i is not None})
+        out: dict[int, dict] = {}
+        for at in range(0, len(ids), 500):  # SQLite's bound-parameter limit
+            chunk = ids[at:at + 500]
+            for r in self._q(f"SELECT id, ego_mode, ego_dt_m, ego_drot_deg, ego_flag FROM fits "
+                             f"WHERE id IN ({placeholders(len(chunk))})", chunk):
+                out[int(r.pop("id"))] = r
+        return out
 
     def begin(self, pair_id: int, *, job_id: int | None, preset: str, origin: str = "auto",
               author: str | None = None, edit_log: list | None = None, base_fit_id: int | None = None) -> dict:
@@ -81,7 +95,8 @@ class FitTable(Table):
 
         result keys used: ``ok``, ``error``, ``error_detail``, ``config``, ``checksum``,
         ``final_loss``, ``quality``, ``outlier_share``, ``n_boxes``, ``n_kept``, ``n_dynamic``,
-        ``epe3d``, ``mdyn``, ``metrics``, ``seconds``, ``worker``, ``software_version``.
+        ``epe3d``, ``mdyn``, ``metrics``, ``seconds``, ``worker``, ``software_version``, and the
+        optional ``ego_mode``, ``ego_dt_m``, ``ego_drot_deg``, ``ego_flag``.
 
         Returns False, recording nothing, when the fit is no longer running (a late result of a
         task whose run was already recovered as interrupted).
@@ -98,12 +113,15 @@ class FitTable(Table):
                 db.execute(
                     "UPDATE fits SET state = 'ok', config = ?, checksum = ?, final_loss = ?, quality = ?, "
                     "outlier_share = ?, n_boxes = ?, n_kept = ?, n_dynamic = ?, epe3d = ?, mdyn = ?, metrics = ?, "
-                    "seconds = ?, worker = ?, software_version = ?, error = NULL, finished_at = ? WHERE id = ?",
+                    "seconds = ?, worker = ?, software_version = ?, error = NULL, finished_at = ?, ego_mode = ?, "
+                    "ego_dt_m = ?, ego_drot_deg = ?, ego_flag = ? WHERE id = ?",
                     [to_json(r.get("config")), r.get("checksum"), finite_or_none(r.get("final_loss")),
                      finite_or_none(r.get("quality")), finite_or_none(r.get("outlier_share")), r.get("n_boxes"),
                      r.get("n_kept"), r.get("n_dynamic"), finite_or_none(r.get("epe3d")), finite_or_none(r.get("mdyn")),
                      None if r.get("metrics") is None else to_json(r["metrics"]), finite_or_none(r.get("seconds")),
-                     r.get("worker"), r.get("software_version") or software_version(), now, int(fit_id)],
+                     r.get("worker"), r.get("software_version") or software_version(), now, r.get("ego_mode"),
+                     finite_or_none(r.get("ego_dt_m")), finite_or_none(r.get("ego_drot_deg")), r.get("ego_flag"),
+                     int(fit_id)],
                 )
                 db.execute(
                     "UPDATE pairs SET status = 'labelled', fit_id = ?, preset = (SELECT preset FROM fits WHERE id = ?), "

@@ -23,6 +23,15 @@ class FrameTable(Table):
             raise FrameNotFound(frame_id)
         return _frame_row(row)
 
+    def poses_of_pair(self, pair_id: int) -> tuple[list[float] | None, list[float] | None]:
+        """The poses (16 numbers row-major ``T_world_sensor``, or None) of pair ``pair_id``'s
+        source and target frames; ``(None, None)`` for an unknown pair."""
+        row = self._one("SELECT f1.pose AS pose1, f2.pose AS pose2 FROM pairs p JOIN frames f1 ON f1.id = p.frame1_id "
+                        "JOIN frames f2 ON f2.id = p.frame2_id WHERE p.id = ?", [int(pair_id)])
+        if row is None:
+            return None, None
+        return from_json(row["pose1"]), from_json(row["pose2"])
+
     def find(self, path: str, key: str = "") -> dict | None:
         """The frame registered for ``(path, key)``, or None (rows as :meth:`get`)."""
         row = self._one("SELECT * FROM frames WHERE path = ? AND key = ?", [str(path), key])
@@ -37,6 +46,12 @@ class FrameTable(Table):
             "RETURNING id", [path, format, int(step), utc_now(), to_json(notes)],
         )
         return int(cur.fetchone()[0])
+
+    def by_checksum(self) -> dict[tuple[str, str], int]:
+        """``{(checksum, key): frame id}`` of every registered frame (the lowest id where files repeat):
+        what an import compares new scans with to find ones already in the project under other paths."""
+        rows = self.db.execute("SELECT checksum, key, min(id) FROM frames GROUP BY checksum, key").fetchall()
+        return {(c, k): int(i) for c, k, i in rows}
 
     def register(
         self, *, source_id: int, path: str, key: str, name: str, format: str, checksum: str,
@@ -60,6 +75,8 @@ class FrameTable(Table):
             )
             return int(cur.lastrowid), "added"
         if old["checksum"] == checksum:
+            if pose_json is not None:  # poses found since (a calibration added, --poses)
+                self.db.execute("UPDATE frames SET pose = ? WHERE id = ? AND pose IS NOT ?", [pose_json, old["id"], pose_json])
             return int(old["id"]), "kept"
         self.db.execute(
             "UPDATE frames SET format = ?, frame_index = ?, timestamp = ?, n_points = ?, checksum = ?, pose = ? WHERE id = ?",

@@ -25,7 +25,8 @@ _HAS_GT = f"p.flow_kind IN {sql_in(GT_FLOW_KINDS)}"
 _COLUMNS = (
     f"p.id, p.name, p.status, p.preset, p.flow_kind, {_HAS_GT} AS has_gt, "
     "p.frame1_id, p.frame2_id, f1.name AS frame1, f2.name AS frame2, p.fit_id, p.quality, "
-    "p.outlier_share, p.epe3d, p.mdyn, p.error, p.updated_at"
+    "p.outlier_share, p.epe3d, p.mdyn, p.error, p.updated_at, "
+    "(SELECT f.seconds FROM fits f WHERE f.id = p.fit_id) AS fit_seconds"
 )
 _DETAIL_COLUMNS = _COLUMNS + ", p.source_id, p.pair_path, p.pair_format, p.created_at"
 _FROM = "pairs p JOIN frames f1 ON f1.id = p.frame1_id JOIN frames f2 ON f2.id = p.frame2_id"
@@ -154,15 +155,23 @@ class PairTable(Table):
         return counts
 
     def aggregate(self) -> dict:
-        """``{"pairs", "with_gt", "mean_quality", "mean_epe3d", "with_mdyn", "edited"}`` over every
-        pair (means over the pairs that have the figure; None when none has; with_mdyn: pairs whose
+        """``{"pairs", "with_gt", "with_ego", "with_pseudo", "mean_quality", "mean_epe3d",
+        "mean_ego_epe3d", "mean_pseudo_epe3d", "with_mdyn", "edited"}`` over every pair. The three
+        flow kinds are kept apart: ``mean_epe3d`` is over ground-truth pairs only, ``mean_ego_epe3d``
+        over pairs with ego-only flow, ``mean_pseudo_epe3d`` over pairs with someone's pseudo-labels
+        (means over the pairs that have the figure; None when none has; with_mdyn: pairs whose
         current fit has the challenge metric; edited: pairs whose current fit is a reviewer's edit)."""
-        row = self._one(f"SELECT count(*) AS pairs, sum({_HAS_GT}) AS with_gt, avg(p.quality) AS q, "
-                        "avg(p.epe3d) AS e, count(p.mdyn) AS m, "
+        row = self._one("SELECT count(*) AS pairs, sum(p.flow_kind = 'gt') AS g, sum(p.flow_kind = 'ego-only') AS eg, "
+                        "sum(p.flow_kind = 'pseudo') AS ps, avg(p.quality) AS q, "
+                        "avg(CASE WHEN p.flow_kind = 'gt' THEN p.epe3d END) AS e, "
+                        "avg(CASE WHEN p.flow_kind = 'ego-only' THEN p.epe3d END) AS ee, "
+                        "avg(CASE WHEN p.flow_kind = 'pseudo' THEN p.epe3d END) AS pe, count(p.mdyn) AS m, "
                         "(SELECT count(*) FROM pairs p2 JOIN fits f ON f.id = p2.fit_id WHERE f.origin = 'edited') AS ed "
                         "FROM pairs p")
-        return {"pairs": row["pairs"], "with_gt": row["with_gt"] or 0, "mean_quality": row["q"],
-                "mean_epe3d": row["e"], "with_mdyn": row["m"], "edited": row["ed"] or 0}
+        return {"pairs": row["pairs"], "with_gt": row["g"] or 0, "with_ego": row["eg"] or 0,
+                "with_pseudo": row["ps"] or 0, "mean_quality": row["q"], "mean_epe3d": row["e"],
+                "mean_ego_epe3d": row["ee"], "mean_pseudo_epe3d": row["pe"], "with_mdyn": row["m"],
+                "edited": row["ed"] or 0}
 
     def challenge_sums(self, key: str = "buckets") -> list[dict]:
         """The challenge metric's bucket sums pooled over the current fits of every pair (what the
@@ -320,8 +329,9 @@ class PairTable(Table):
         )
 
     def find(self, frame1_id: int, frame2_id: int) -> dict | None:
-        """``{"id", "status", "flow_kind", "pair_format", "error"}`` of the pair of these frames, or None."""
-        return self._one("SELECT id, status, flow_kind, pair_format, error FROM pairs WHERE frame1_id = ? AND frame2_id = ?",
+        """``{"id", "name", "status", "preset", "flow_kind", "pair_format", "error"}`` of the pair of these frames, or None."""
+        return self._one("SELECT id, name, status, preset, flow_kind, pair_format, error FROM pairs "
+                         "WHERE frame1_id = ? AND frame2_id = ?",
                          [int(frame1_id), int(frame2_id)])
 
     def register(
@@ -333,7 +343,8 @@ class PairTable(Table):
         with outcome ``"added"`` or ``"kept"``. A kept pair that failed at import is re-checked:
         ``error`` None puts it back to ``new``. Called inside ``with store.write():``."""
         self._need_tx()
-        old = self._one("SELECT id, status, error FROM pairs WHERE frame1_id = ? AND frame2_id = ?", [frame1_id, frame2_id])
+        old = self._one("SELECT id, status, error, pair_path FROM pairs WHERE frame1_id = ? AND frame2_id = ?",
+                        [frame1_id, frame2_id])
         now = utc_now()
         if old is None:
             cur = self.db.execute(
@@ -343,6 +354,11 @@ class PairTable(Table):
                  "failed" if error else "new", preset, error, now, now],
             )
             return int(cur.lastrowid), "added"
+        if pair_path is not None and old["pair_path"] is None and error is None:
+            # The same two scans reached through a pair format (an AV2 log with its flow labels):
+            # the pair gains the pair file and its flow.
+            self.db.execute("UPDATE pairs SET pair_path = ?, pair_format = ?, flow_kind = ?, updated_at = ? WHERE id = ?",
+                            [pair_path, pair_format, flow_kind, now, old["id"]])
         if old["status"] == "failed" and old["error"] and error is None:
             self.db.execute("UPDATE pairs SET status = 'new', error = NULL, pair_format = ?, flow_kind = ?, "
                             "updated_at = ? WHERE id = ?", [pair_format, flow_kind, now, old["id"]])

@@ -13,7 +13,9 @@ referenced by their path relative to the project root):
                 listing, the latest error.
 ``fits``        one row per optimisation run: state (running / ok / failed / interrupted), config
                 JSON, fit file, final loss, quality, EPE metrics (JSON, with the challenge
-                metric's bucket sums), mDyn, time, software version, error text.
+                metric's bucket sums), mDyn, time, software version, error text, and the ego
+                motion's source (estimate / poses / poses-init) with its disagreement with the
+                pair's poses and a review flag when that is large.
 ``label_sets``  augmentation config + seed + variant count, tied to a fit.
 ``reviews``     accept / reject decisions with reviewer, note and time; history kept, latest wins
                 (it is also written to ``pairs.status``).
@@ -37,8 +39,12 @@ PAIR_STATUSES: tuple[str, ...] = ("new", "labelling", "labelled", "failed", "acc
 FLOW_KINDS: tuple[str, ...] = ("gt", "ego-only", "pseudo", "none")
 """What a pair's flow is (``sfl_core.types.FLOW_KINDS``): ground truth, ego-motion-only flow,
 someone's pseudo-labels, or no flow."""
-GT_FLOW_KINDS: tuple[str, ...] = ("gt", "ego-only")
-"""Flow kinds scored as ground truth (EPE is computed for these; ``sfl_core.types.GT_FLOW_KINDS``)."""
+GT_FLOW_KINDS: tuple[str, ...] = ("gt",)
+"""Flow kinds that are ground truth (``sfl_core.types.GT_FLOW_KINDS``). A pair's ``epe3d`` is
+against its own flow whatever its kind: ground-truth EPE for ``gt``, "ego EPE" for ``ego-only``,
+"pseudo EPE" (agreement with someone's labels) for ``pseudo``; summaries keep the three apart."""
+FLOW_KIND_LABELS: dict[str, str] = {"gt": "EPE3D", "ego-only": "ego EPE", "pseudo": "pseudo EPE"}
+"""What a pair's ``epe3d`` is called, by its flow kind."""
 FIT_STATES: tuple[str, ...] = ("running", "ok", "failed", "interrupted")
 DECISIONS: tuple[str, ...] = ("accept", "reject")
 JOB_KINDS: tuple[str, ...] = ("label", "export")
@@ -214,7 +220,25 @@ def m0003_fit_revisions(db: Database) -> None:
                "AND f.id < fits.id AND f.state = 'ok')")
 
 
-SCHEMA_VERSION = 3
+EGO_MODES: tuple[str, ...] = ("estimate", "poses", "poses-init")
+"""Where a fit's ego motion came from (``sfl_core.labeller.config.EGO_MODES``): the scans alone,
+the poses held fixed, or the poses refined by the labeller."""
+
+
+@migrations(name="0004_fit_ego")
+def m0004_fit_ego(db: Database) -> None:
+    """Poses as evidence: where each fit's ego motion came from (``ego_mode``; NULL for fits made
+    before, and for edits of them), how far it is from the ego motion of the pair's poses
+    (``ego_dt_m`` metres, ``ego_drot_deg`` degrees; NULL when the pair has no poses), and
+    ``ego_flag``, a sentence when that disagreement is large enough for a reviewer to look
+    (``app.labelling.EGO_FLAG_DT_M`` / ``EGO_FLAG_DROT_DEG``), else NULL."""
+    db.execute(f"ALTER TABLE fits ADD COLUMN ego_mode TEXT CHECK (ego_mode IN {sql_in(EGO_MODES)})")
+    db.execute("ALTER TABLE fits ADD COLUMN ego_dt_m REAL")
+    db.execute("ALTER TABLE fits ADD COLUMN ego_drot_deg REAL")
+    db.execute("ALTER TABLE fits ADD COLUMN ego_flag TEXT")
+
+
+SCHEMA_VERSION = 4
 """Version of the schema this sfl writes: the number of migrations above (a test checks they agree)."""
 
 

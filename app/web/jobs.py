@@ -30,7 +30,7 @@ from app.errors import (
     JobCancelled,
     StoreError,
 )
-from app.labelling import LabelTask, check_preset, label_pair
+from app.labelling import LabelTask, check_ego_mode, check_preset, label_pair
 from app.store import PairFilter, Store
 
 if TYPE_CHECKING:
@@ -58,27 +58,30 @@ def optimise_pair(
     on_step: Callable[[dict], None] | None = None,
     step_every: int = LIVE_STEP_EVERY,
     on_job: Callable[[dict], None] | None = None,
+    ego_mode: str | None = None,
 ) -> dict:
     """Fit pair ``pair_id`` again in this process and make the result its current fit.
 
     preset: labeller preset (default: the pair's); iterations: override of the optimiser's
     iteration count; on_step / step_every: the optimiser's observer (see
     :func:`sfl_core.pipeline.estimate`), which may raise :class:`JobCancelled` to stop;
-    on_job: called with the job row as soon as it exists.
+    on_job: called with the job row as soon as it exists. ego_mode: ``estimate``, ``poses`` or
+    ``poses-init`` (None: the preset's, ``poses-init``).
     Recorded as a ``label`` job of one pair (``params.task = "optimise"``); raises
     :class:`ProjectBusy` while another label run is alive, :class:`ConflictError` when the pair
     is being labelled. Returns the new fit row (state ``ok`` or ``failed``).
     """
     source = store.pairs.source(pair_id)
     preset = check_preset(preset or source.preset)
+    check_ego_mode(ego_mode)
     job = store.jobs.start("label", {"task": "optimise", "pairs": [int(pair_id)], "preset": preset,
-                                     "iterations": iterations, "redo": True, "engine": "web"})
+                                     "iterations": iterations, "redo": True, "engine": "web", "ego_mode": ego_mode})
     try:
         store.jobs.update(job["id"], total=1, message="starting")
         if on_job is not None:
             on_job(job)
         fit_row = store.fits.begin(pair_id, job_id=job["id"], preset=preset)
-        task = LabelTask.for_fit(store, fit_row, source, iterations=iterations, threads=None)
+        task = LabelTask.for_fit(store, fit_row, source, iterations=iterations, threads=None, ego_mode=ego_mode)
         result = label_pair(task, on_step=on_step, step_every=step_every).to_dict()
         store.fits.finish(fit_row["id"], result)
     except JobCancelled:
@@ -173,12 +176,14 @@ class WebJobs:
                 self._pending.remove(run)
 
     def start_label(self, project: str, *, preset: str | None = None, pair_ids: list[int] | None = None,
-                    redo: bool = False, limit: int | None = None) -> dict:
-        """Start "auto-label pending" (or the given pairs) on project ``project``; its job row."""
+                    redo: bool = False, limit: int | None = None, ego_mode: str | None = None) -> dict:
+        """Start "auto-label pending" (or the given pairs) on project ``project``; its job row.
+        ego_mode: as ``sfl label --ego`` (None: ``poses-init``)."""
         from app.batch import label_project
 
         if preset is not None:
             check_preset(preset)
+        check_ego_mode(ego_mode)
         s = self.state.settings
         with self.state.open_store(project) as store:
             todo, _ = store.pairs.to_label(pair_ids=pair_ids, redo=redo)
@@ -187,13 +192,15 @@ class WebJobs:
         def body(run: _Run) -> None:
             with Store.open(run.root) as store:
                 label_project(store, preset=preset, workers=max(1, min(s.label_workers, len(todo) or 1)),
-                              pair_ids=pair_ids, redo=redo, engine=s.label_engine, limit=limit)
+                              pair_ids=pair_ids, redo=redo, engine=s.label_engine, limit=limit, ego_mode=ego_mode)
 
         return self._spawn(project, "label", "label", body)
 
     def start_optimise(self, project: str, pair_id: int, *, preset: str | None = None,
-                       iterations: int | None = None, stream: bool = True) -> dict:
-        """Start re-optimising one pair, streamed to every open 3D view of that pair; its job row."""
+                       iterations: int | None = None, stream: bool = True, ego_mode: str | None = None) -> dict:
+        """Start re-optimising one pair, streamed to every open 3D view of that pair; its job row.
+        ego_mode: as ``sfl label --ego`` (None: ``poses-init``)."""
+        check_ego_mode(ego_mode)
         with self.state.open_store(project) as store:
             row = store.pairs.get(pair_id)
             if row["status"] == "labelling":
@@ -229,7 +236,7 @@ class WebJobs:
                 message = "optimisation stopped"
                 try:
                     fit = optimise_pair(store, pair_id, preset=preset, iterations=iterations, on_step=on_step,
-                                        on_job=on_job)
+                                        on_job=on_job, ego_mode=ego_mode)
                     run.live["fit_id"] = fit["id"]
                     message = (f"done: fit {fit['id']}, quality {fit['quality']:.3f} m" if fit["state"] == "ok"
                                and fit["quality"] is not None else f"fit {fit['id']} {fit['state']}: {fit['error'] or ''}")

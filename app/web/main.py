@@ -1,6 +1,7 @@
 """The web tool: ``create_app(settings)`` builds the FastAPI app (JSON API under ``/api``, pages,
-``static/``), every request checked for the access token (:mod:`app.web.access`, the token in
-``app.state.access_token``); its lifespan starts and stops the 3D viewer and the background jobs."""
+the package data folder ``app/web/static/`` at ``/static``), every request checked for the access
+token (:mod:`app.web.access`, the token in ``app.state.access_token``); its lifespan starts and
+stops the 3D viewer and the background jobs."""
 
 from __future__ import annotations
 

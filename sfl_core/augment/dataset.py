@@ -22,12 +22,22 @@ Sources (a list, mixed freely):
 - a path to an exported label-set sample ``.npz`` (:func:`read_label_export`).
 
 Path sources are read on first use and cached by each worker.
+
+An ``sfl export`` folder (format ``npz``) is read with :meth:`AugmentedFlowDataset.from_export`,
+either serving its samples as written (``mode="exported"``) or drawing fresh augmentations of each
+pair's fit (``mode="augment"``, one source per pair: every variant file of a pair holds the same
+fit on the same rows). Of the export's ``manifest.json`` only these keys are read:
+``schema`` (``"sfl.export"``), ``schema_version`` (1), ``options.format`` (``"npz"``),
+``options.variants``, ``options.points``, ``augment_config`` (an :class:`AugmentConfig` dict),
+``pairs`` (its length) and ``samples[*].files``, ``.pair_id``, ``.fit_id``, ``.variant``.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -42,6 +52,12 @@ from .labels import _source_points, augment, generate_labels, warp_rows
 
 #: Arrays an exported label-set sample must hold.
 EXPORT_REQUIRED = ("pc1", "ego_T", "boxes", "box_T", "motion_prob", "point_box")
+#: The manifest of an ``sfl export`` folder, its schema name and the version this module reads.
+EXPORT_MANIFEST = "manifest.json"
+EXPORT_SCHEMA = "sfl.export"
+EXPORT_SCHEMA_VERSION = 1
+#: Export formats :meth:`AugmentedFlowDataset.from_export` reads.
+DATASET_FORMATS = ("npz",)
 
 
 @dataclass(frozen=True, eq=False)
@@ -163,6 +179,105 @@ def as_label_source(item) -> LabelSource:
     )
 
 
+@dataclass(frozen=True)
+class ExportIndex:
+    """What :func:`read_export_manifest` found in an ``sfl export`` folder.
+
+    manifest: the manifest's path; files: every sample file, by pair id, then variant;
+    file_pair: (len(files),) the position in ``pair_ids`` of each file's pair; pair_ids: the
+    exported pairs, ascending; variants: samples per pair; points: source
+    rows per sample the export asked for (0 = every row of the scoring region); augment_config:
+    the export's augmentation config (a dict for :meth:`AugmentConfig.from_dict`).
+    """
+
+    manifest: Path
+    files: tuple[Path, ...]
+    file_pair: tuple[int, ...]
+    pair_ids: tuple[int, ...]
+    variants: int
+    points: int
+    augment_config: dict
+
+    def pair_files(self, k: int) -> list[Path]:
+        """The sample files of pair ``pair_ids[k]``, by variant."""
+        return [f for f, j in zip(self.files, self.file_pair) if j == k]
+
+
+def read_export_manifest(folder: str | Path) -> ExportIndex:
+    """Read and check the manifest of the ``sfl export`` folder ``folder`` (keys read: module docstring).
+
+    Raises ``FileNotFoundError`` naming the folder, manifest or sample file that is missing, and
+    ``ValueError`` naming the manifest when it is not an sfl export manifest of a version this
+    module reads, was written in a format other than ``npz``, or is inconsistent.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: no such export folder")
+    path = folder / EXPORT_MANIFEST
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file; {folder} is not an sfl export folder "
+                                "(write one with `sfl export`)")
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ValueError(f"{path}: not a readable JSON manifest ({exc})") from None
+    if not isinstance(manifest, dict) or manifest.get("schema") != EXPORT_SCHEMA:
+        found = manifest.get("schema") if isinstance(manifest, dict) else type(manifest).__name__
+        raise ValueError(f"{path}: not an sfl export manifest (schema {found!r}, expected {EXPORT_SCHEMA!r})")
+    if manifest.get("schema_version") != EXPORT_SCHEMA_VERSION:
+        raise ValueError(f"{path}: export manifest version {manifest.get('schema_version')!r} is not supported "
+                         f"(this sfl reads version {EXPORT_SCHEMA_VERSION})")
+    try:
+        options, samples, n_pairs = manifest["options"], manifest["samples"], len(manifest["pairs"])
+        fmt, variants, points = options["format"], int(options["variants"]), int(options["points"])
+        config = dict(manifest["augment_config"])
+        entries = [(s["files"], int(s["pair_id"]), s.get("fit_id"), int(s["variant"])) for s in samples]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: malformed export manifest ({type(exc).__name__}: {exc})") from None
+    if fmt not in DATASET_FORMATS:
+        raise ValueError(f"{path}: the export was written in format {fmt!r}; AugmentedFlowDataset reads "
+                         f"{' or '.join(map(repr, DATASET_FORMATS))} exports only (sfl export --format npz)")
+    if len(entries) != n_pairs * variants or not entries:
+        raise ValueError(f"{path}: lists {len(entries)} samples, expected {n_pairs} pairs x {variants} variants"
+                         + (" (an empty export)" if not entries else ""))
+    root = folder.resolve()
+    files, file_pair, pair_ids, fits = [], [], [], {}
+    for names, pid, fit_id, _ in sorted(entries, key=lambda e: (e[1], e[3])):
+        if not isinstance(names, list) or len(names) != 1 or not str(names[0]).endswith(".npz"):
+            raise ValueError(f"{path}: sample of pair {pid} should list one .npz file, got {names!r}")
+        file = folder / names[0]
+        if not file.resolve().is_relative_to(root):
+            raise ValueError(f"{path}: sample file {names[0]!r} is outside the export folder")
+        if not file.is_file():
+            raise FileNotFoundError(f"{file}: sample file listed in {path} is missing")
+        if pid not in fits:
+            fits[pid] = fit_id
+            pair_ids.append(pid)
+        elif fits[pid] != fit_id:
+            raise ValueError(f"{path}: the samples of pair {pid} come from different fits ({fits[pid]}, {fit_id})")
+        files.append(file)
+        file_pair.append(len(pair_ids) - 1)
+    if len(pair_ids) != n_pairs:
+        raise ValueError(f"{path}: samples of {len(pair_ids)} pairs, but {n_pairs} pairs listed")
+    return ExportIndex(manifest=path, files=tuple(files), file_pair=tuple(file_pair), pair_ids=tuple(pair_ids),
+                       variants=variants, points=points, augment_config=config)
+
+
+def read_exported_sample(path: str | Path) -> dict[str, np.ndarray]:
+    """The arrays of one exported ``.npz`` sample as written (``pc1, pc2, flow`` (S,3) float32 checked;
+    every other array passed through); :class:`~sfl_core.errors.ScanFormatError` naming the file."""
+    arrays = dict(read_npz(path))
+    missing = [k for k in ("pc1", "pc2", "flow") if k not in arrays]
+    if missing:
+        raise ScanFormatError(path, f"is not an exported sample: missing {', '.join(missing)}")
+    shape = arrays["pc1"].shape
+    for k in ("pc1", "pc2", "flow"):
+        a = arrays[k]
+        if a.ndim != 2 or a.shape[1] != 3 or a.shape != shape or a.dtype != np.float32:
+            raise ScanFormatError(path, f"{k} must be (S, 3) float32 like pc1 {shape}, got {a.dtype} {a.shape}")
+    return arrays
+
+
 def sample_rows(usable: np.ndarray, n_points: int, rng: np.random.Generator) -> np.ndarray:
     """``n_points`` source rows (int64) drawn from the True rows of ``usable (N,) bool``.
 
@@ -178,6 +293,11 @@ def sample_rows(usable: np.ndarray, n_points: int, rng: np.random.Generator) -> 
     return rng.permutation(np.concatenate([pool, extra]))
 
 
+def _check_count(name: str, value) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
 class AugmentedFlowDataset(Dataset):
     """Training samples ``(pc1, pc2, flow)``, each ``(n_points, 3)`` float32 tensors (module docstring).
 
@@ -185,6 +305,11 @@ class AugmentedFlowDataset(Dataset):
     n_points: rows per sample (8192 as in the paper's training); shuffle_pc2: permute pc2's rows.
     seed: base seed (None = fresh entropy on every load); repeats: items per source per epoch
     (default ``config.variants``). Item ``i`` uses source ``i % len(sources)``.
+    :meth:`from_export` reads an ``sfl export`` folder instead.
+
+    Attributes besides the arguments: ``mode`` (``"augment"``: every item a fresh draw;
+    ``"exported"``: an export's sample files as written), ``length`` (items per epoch) and, in
+    exported mode, ``files`` (the sample file of each item).
     """
 
     def __init__(
@@ -201,21 +326,81 @@ class AugmentedFlowDataset(Dataset):
         if not self.items:
             raise ValueError("AugmentedFlowDataset needs at least one source")
         self.config = resolve_augment_config(config)
-        if isinstance(n_points, bool) or not isinstance(n_points, int) or n_points < 1:
-            raise ValueError(f"n_points must be a positive integer, got {n_points!r}")
+        _check_count("n_points", n_points)
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
             raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
         self.repeats = self.config.variants if repeats is None else repeats
-        if isinstance(self.repeats, bool) or not isinstance(self.repeats, int) or self.repeats < 1:
-            raise ValueError(f"repeats must be a positive integer, got {repeats!r}")
-        self.n_points = n_points
+        _check_count("repeats", self.repeats)
+        self.n_points: int | None = n_points
         self.shuffle_pc2 = bool(shuffle_pc2)
         self.seed = seed
         self.epoch = 0
+        self.mode: Literal["augment", "exported"] = "augment"
+        self.length = len(self.items) * self.repeats
+        self.files: tuple[Path, ...] = ()
+        self._file_item: tuple[int, ...] = ()
         self._cache: dict[int, LabelSource] = {}
 
+    @classmethod
+    def from_export(
+        cls,
+        folder: str | Path,
+        *,
+        mode: Literal["exported", "augment"] = "exported",
+        config: AugmentConfig | str | None = None,
+        n_points: int | None = None,
+        length: int | None = None,
+        shuffle_pc2: bool = False,
+        seed: int | None = 0,
+    ) -> "AugmentedFlowDataset":
+        """The samples of the ``sfl export`` folder ``folder`` (format ``npz``; checked by
+        :func:`read_export_manifest`, whose errors name the missing or bad file).
+
+        ``mode="exported"``: item ``i`` is the ``i``-th sample file (by pair id, then variant)
+        as written: ``pc1, pc2, flow`` from the file, pc2's rows permuted only with
+        ``shuffle_pc2``; ``len`` = pairs x variants. config, n_points and length do not apply.
+
+        ``mode="augment"``: one source per pair, the fit its variant files share on the rows they
+        were sampled on; every item draws a fresh augmentation with ``config`` (default: the
+        export's own) on ``n_points`` rows (default: the export's ``points``); ``len`` = ``length``
+        (default pairs x variants) and item ``i`` uses pair ``i % pairs``.
+
+        seed, :meth:`set_epoch`: as in the constructor (item ``i`` of epoch ``e`` draws from
+        ``(seed, e, i)``; in exported mode only pc2's permutation is drawn).
+        """
+        if mode not in ("exported", "augment"):
+            raise ValueError(f"mode must be 'exported' or 'augment', got {mode!r}")
+        export = read_export_manifest(folder)
+        sources = [export.pair_files(k)[0] for k in range(len(export.pair_ids))]
+        if mode == "exported":
+            given = [name for name, value in (("config", config), ("n_points", n_points), ("length", length))
+                     if value is not None]
+            if given:
+                raise ValueError(f"{', '.join(given)} only apply to mode='augment'; mode='exported' serves the "
+                                 f"samples listed in {export.manifest} as written")
+        if config is None:
+            try:
+                config = AugmentConfig.from_dict(export.augment_config)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"{export.manifest}: bad augment_config ({exc})") from None
+        if mode == "exported":
+            ds = cls(sources, config, shuffle_pc2=shuffle_pc2, seed=seed, repeats=export.variants)
+            ds.mode, ds.n_points = "exported", export.points or None
+            ds.files, ds._file_item = export.files, export.file_pair
+            return ds
+        if n_points is None:
+            if export.points == 0:
+                raise ValueError(f"{export.manifest}: the export kept every row of each pair (points 0), so its "
+                                 "pairs differ in size; pass n_points")
+            n_points = export.points
+        ds = cls(sources, config, n_points=n_points, shuffle_pc2=shuffle_pc2, seed=seed, repeats=export.variants)
+        if length is not None:
+            _check_count("length", length)
+            ds.length = length
+        return ds
+
     def __len__(self) -> int:
-        return len(self.items) * self.repeats
+        return self.length
 
     def set_epoch(self, epoch: int) -> None:
         """Use the draws of ``epoch`` (a non-negative integer) from now on."""
@@ -224,8 +409,9 @@ class AugmentedFlowDataset(Dataset):
         self.epoch = epoch
 
     def source(self, index: int) -> LabelSource:
-        """The source of item ``index`` (read and cached on first use)."""
-        k = index % len(self.items)
+        """The source of item ``index`` (read and cached on first use); from an export, the fit of
+        the item's pair."""
+        k = self._file_item[index] if self.mode == "exported" else index % len(self.items)
         if k not in self._cache:
             self._cache[k] = as_label_source(self.items[k])
         return self._cache[k]
@@ -236,16 +422,21 @@ class AugmentedFlowDataset(Dataset):
         Returns a dict: ``pc1, pc2, flow`` (n_points, 3) float32 (pc2 shuffled when asked),
         ``rows`` (n_points,) int64 source rows of pc1, ``pc2_order`` (n_points,) int64 with
         ``pc2 == pc1_target[pc2_order]``, ``dynamic`` (n_points,) bool, and ``label`` (the
-        :class:`~sfl_core.augment.labels.Label` before shuffling).
+        :class:`~sfl_core.augment.labels.Label` before shuffling). From an export, ``rows`` index
+        the pair's exported sample (its own ``rows`` map them to the scan's rows). In exported mode
+        the arrays are the file's: ``rows`` and ``dynamic`` as written, ``label`` None, and
+        ``path`` the sample file.
         """
         if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < len(self):
             raise IndexError(f"index {index!r} is out of range for {len(self)} items")
-        src = self.source(int(index))
         if self.seed is None:
             rng = np.random.default_rng()
         else:
             rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(self.epoch, int(index))))
         rows_rng, aug_rng, shuffle_rng = rng.spawn(3)
+        if self.mode == "exported":
+            return self._exported_sample(int(index), shuffle_rng)
+        src = self.source(int(index))
         try:
             rows = sample_rows(src.usable, self.n_points, rows_rng)
         except ValueError as exc:
@@ -255,6 +446,17 @@ class AugmentedFlowDataset(Dataset):
         return {
             "pc1": label.pc1, "pc2": label.pc2[order], "flow": label.flow, "rows": rows,
             "pc2_order": order, "dynamic": label.dynamic, "label": label,
+        }
+
+    def _exported_sample(self, index: int, shuffle_rng: np.random.Generator) -> dict:
+        path = self.files[index]
+        arrays = read_exported_sample(path)
+        n = len(arrays["pc1"])
+        order = shuffle_rng.permutation(n) if self.shuffle_pc2 else np.arange(n)
+        pc2 = arrays["pc2"][order] if self.shuffle_pc2 else arrays["pc2"]
+        return {
+            "pc1": arrays["pc1"], "pc2": pc2, "flow": arrays["flow"], "rows": arrays.get("rows"),
+            "pc2_order": order, "dynamic": arrays.get("dynamic"), "label": None, "path": path,
         }
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

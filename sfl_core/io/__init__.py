@@ -22,6 +22,7 @@ from .poses import (
     read_kitti_poses as read_kitti_poses,
     relative_transform as relative_transform,
 )
+from .presets import preset_for as preset_for
 from .scan import (
     SCAN_EXTENSIONS as SCAN_EXTENSIONS,
     SCAN_FORMATS as SCAN_FORMATS,
@@ -43,6 +44,6 @@ __all__ = [
     "PAIR_FORMATS", "SCAN_EXTENSIONS", "SCAN_FORMATS", "FrameRef", "FrameSequence", "PairRef",
     "consecutive_pairs", "detect_pair_format", "detect_scan_format", "detect_sequence_format",
     "is_scan_file", "kitti_velo_poses", "load_frame_pair", "load_pair", "load_pair_from_scans",
-    "load_peer_flow", "load_scan", "load_sequence", "read_av2_poses", "read_kitti_calib",
+    "load_peer_flow", "load_scan", "load_sequence", "preset_for", "read_av2_poses", "read_kitti_calib",
     "read_kitti_poses", "relative_transform", "save_pair",
 ]

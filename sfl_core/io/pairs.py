@@ -167,20 +167,22 @@ def _load_generic_npz(path: Path, z: Any, frame: Frame) -> ScanPair:
     return _to_lidar(pair, "frame= argument")
 
 
-def _load_av2_log(root: Path) -> ScanPair:
-    """Argoverse 2 log: ``flow_labels.feather`` rows belong to the sweep with the same row count."""
+def av2_labelled_sweeps(root: str | Path) -> tuple[Path, Path]:
+    """The two sweeps ``(source, target)`` of an Argoverse 2 log that its ``flow_labels.feather``
+    labels: the sweep with as many points as the label file has rows, and the next one. Reads only
+    the files' row counts. Raises :class:`ScanFormatError` naming the file when it cannot tell."""
     import pyarrow.feather as feather
 
-    label_file = root / "flow_labels.feather"
+    label_file = Path(root) / "flow_labels.feather"
     try:
-        labels = feather.read_table(label_file)
-    except (OSError, ValueError) as exc:
-        raise ScanFormatError(label_file, f"could not be read as a feather table: {exc}") from None
-    need = ("flow_tx_m", "flow_ty_m", "flow_tz_m")
-    missing = [c for c in need if c not in labels.column_names]
-    if missing:
-        raise ScanFormatError(label_file, f"lacks column(s) {', '.join(missing)} of an AV2 flow label file")
-    n = labels.num_rows
+        n = feather.read_table(label_file, columns=["flow_tx_m"], memory_map=True).num_rows
+    except (OSError, ValueError, KeyError) as exc:
+        raise ScanFormatError(label_file, f"could not be read as an AV2 flow label table: {exc}") from None
+    return _labelled_sweeps(Path(root), n)
+
+
+def _labelled_sweeps(root: Path, n: int) -> tuple[Path, Path]:
+    label_file = root / "flow_labels.feather"
     lidar = root / "sensors" / "lidar"
     sweeps = sorted((f for f in lidar.glob("*.feather") if f.stem.isdigit()), key=lambda f: int(f.stem))
     if not sweeps:
@@ -195,7 +197,24 @@ def _load_av2_log(root: Path) -> ScanPair:
     k = match[0]
     if k + 1 >= len(sweeps):
         raise ScanFormatError(label_file, f"labels the last sweep {sweeps[k].name}, which has no next sweep to pair with")
-    f1, f2 = sweeps[k], sweeps[k + 1]
+    return sweeps[k], sweeps[k + 1]
+
+
+def _load_av2_log(root: Path) -> ScanPair:
+    """Argoverse 2 log: ``flow_labels.feather`` rows belong to the sweep with the same row count."""
+    import pyarrow.feather as feather
+
+    label_file = root / "flow_labels.feather"
+    try:
+        labels = feather.read_table(label_file)
+    except (OSError, ValueError) as exc:
+        raise ScanFormatError(label_file, f"could not be read as a feather table: {exc}") from None
+    need = ("flow_tx_m", "flow_ty_m", "flow_tz_m")
+    missing = [c for c in need if c not in labels.column_names]
+    if missing:
+        raise ScanFormatError(label_file, f"lacks column(s) {', '.join(missing)} of an AV2 flow label file")
+    n = labels.num_rows
+    f1, f2 = _labelled_sweeps(root, n)
     scan1, scan2 = load_scan(f1, format="argoverse2"), load_scan(f2, format="argoverse2")
     cols = {c: labels.column(c).to_numpy(zero_copy_only=False) for c in labels.column_names}
     flow = np.stack([cols[c] for c in need], axis=1).astype(np.float32)

@@ -16,9 +16,10 @@ format         extensions          layout
 ``pcd``        ``.pcd``            PCL point cloud (read with open3d)
 ``ply``        ``.ply``            PLY vertices (read with open3d)
 ``xyz``        ``.xyz``, ``.txt``  text, >=3 whitespace- or comma-separated columns
+``parquet``    ``.parquet``        Parquet table with columns x, y, z [, intensity / i]
 =============  ==================  =================================================
 
-The readers live in :mod:`.kitti`, :mod:`.nuscenes`, :mod:`.argoverse2` and :mod:`.generic`; they
+The readers live in :mod:`.kitti`, :mod:`.nuscenes`, :mod:`.argoverse2`, :mod:`.parquet` and :mod:`.generic`; they
 are imported only when a file of their kind is read, so importing this module stays cheap.
 """
 
@@ -35,8 +36,8 @@ from ..errors import ScanFormatError
 from ..frames import Frame, camera_to_lidar, check_frame
 from ..types import Scan
 
-ScanFormat = Literal["kitti", "nuscenes", "argoverse2", "npy", "npz", "pcd", "ply", "xyz"]
-SCAN_FORMATS: tuple[str, ...] = ("kitti", "nuscenes", "argoverse2", "npy", "npz", "pcd", "ply", "xyz")
+ScanFormat = Literal["kitti", "nuscenes", "argoverse2", "npy", "npz", "pcd", "ply", "xyz", "parquet"]
+SCAN_FORMATS: tuple[str, ...] = ("kitti", "nuscenes", "argoverse2", "npy", "npz", "pcd", "ply", "xyz", "parquet")
 
 # Longer suffixes come first so that ".pcd.bin" wins over ".bin".
 _FORMAT_BY_EXTENSION: dict[str, ScanFormat] = {
@@ -49,6 +50,7 @@ _FORMAT_BY_EXTENSION: dict[str, ScanFormat] = {
     ".ply": "ply",
     ".xyz": "xyz",
     ".txt": "xyz",
+    ".parquet": "parquet",
 }
 SCAN_EXTENSIONS: tuple[str, ...] = tuple(_FORMAT_BY_EXTENSION)
 
@@ -229,6 +231,9 @@ def load_scan(
     elif fmt == "argoverse2":
         from .argoverse2 import read_av2_feather
         scan = read_av2_feather(p)
+    elif fmt == "parquet":
+        from .parquet import read_parquet_scan
+        scan = read_parquet_scan(p)
     else:
         from . import generic
         if fmt == "npz":

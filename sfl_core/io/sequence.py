@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Sequence
@@ -137,10 +138,7 @@ class FrameSequence:
         if not -len(self) <= i < len(self):
             raise IndexError(f"frame position {i} is out of range for a sequence of {len(self)} frames")
         ref = self.frames[i]
-        if ref.key is not None:
-            scan = _load_npz_frame(ref.path, ref.key)
-        else:
-            scan = load_scan(ref.path, format=self.scan_format)
+        scan = load_frame(ref.path, format=self.scan_format, key=ref.key)
         if ref.timestamp is not None and scan.timestamp is None:
             scan = dataclasses.replace(scan, timestamp=ref.timestamp)
         return scan
@@ -254,6 +252,14 @@ def _check_time_steps(
     return out
 
 
+def load_frame(path: str | Path, *, format: ScanFormat | None = None, key: str | None = None) -> Scan:
+    """Read one registered frame: a scan file, a frame ``xyz_<k>`` of a multi-frame ``.npz`` (with
+    its own intensity / reflectivity and ring arrays), or the ``key`` array of an ``.npz`` scan."""
+    if key and _FRAME_KEY.match(key) and str(path).lower().endswith(".npz"):
+        return _load_npz_frame(str(path), key)
+    return load_scan(path, format=format, key=key or None)
+
+
 def load_frame_pair(seq: FrameSequence, pair_ref: PairRef | tuple[int, int]) -> ScanPair:
     """Read the two frames of ``pair_ref`` as a :class:`ScanPair` in the lidar frame.
 
@@ -357,7 +363,7 @@ def detect_sequence_format(path: str | Path) -> str:
     """Return the sequence layout of ``path`` from its content (module docstring), or raise SequenceError."""
     p = Path(path)
     if p.is_file():
-        if p.name.lower().endswith(".npz") and _npz_frame_keys(p):
+        if p.name.lower().endswith(".npz") and npz_frame_keys(p):
             return "frames-npz"
         raise SequenceError(p, "is a file but not a multi-frame .npz (keys xyz_0, xyz_1, ...); pass a folder of scans")
     if (p / "velodyne").is_dir() and any((p / "velodyne").glob("*.bin")):
@@ -391,20 +397,78 @@ def _kitti_sequence(root: Path, calib: np.ndarray | None = None) -> FrameSequenc
         rows = _rows_for(frames, len(t), times_file, "times")
         frames = [dataclasses.replace(f, timestamp=float(t[r])) for f, r in zip(frames, rows)]
 
-    pose_file = root / "poses.txt"
-    if not pose_file.is_file():
-        pose_file = root.parent.parent / "poses" / f"{root.name}.txt"
-    if pose_file.is_file():
-        if calib is None and (root / "calib.txt").is_file():
-            calib = read_kitti_calib(root / "calib.txt")
+    if all(f.timestamp is None for f in frames):
+        side_times = _kitti_times_file(root)
+        if side_times is not None:
+            t = _read_times(side_times)
+            try:
+                rows = _rows_for(frames, len(t), side_times, "times")
+            except SequenceError as exc:
+                notes.append(f"{side_times} is not used: {exc.problem}")
+            else:
+                frames = [dataclasses.replace(f, timestamp=float(t[r])) for f, r in zip(frames, rows)]
+                notes.append(f"timestamps from {side_times}")
+
+    pose_file = _kitti_pose_file(root)
+    if pose_file is not None:
+        calib_file = None
         if calib is None:
-            notes.append(f"found {pose_file} but no calib.txt, so frames have no lidar poses")
+            calib_file = _kitti_calib_file(root)
+            if calib_file is not None:
+                calib = read_kitti_calib(calib_file)
+        if calib is None:
+            notes.append(f"found {pose_file} but no calibration (calib.txt, or calib*.txt in a subfolder), "
+                         "so frames have no lidar poses; pass calib= (sfl import --calib FILE)")
         else:
             P = kitti_velo_poses(read_kitti_poses(pose_file), calib)
-            rows = _rows_for(frames, len(P), pose_file, "poses")
-            frames = [dataclasses.replace(f, pose=P[r]) for f, r in zip(frames, rows)]
-            notes.append(f"poses from {pose_file}")
+            try:
+                rows = _rows_for(frames, len(P), pose_file, "poses")
+            except SequenceError as exc:
+                notes.append(f"{pose_file} is not used: {exc.problem}")
+            else:
+                frames = [dataclasses.replace(f, pose=P[r]) for f, r in zip(frames, rows)]
+                notes.append(f"poses from {pose_file}" + (f" with the calibration {calib_file}" if calib_file else ""))
     return FrameSequence(frames, format="kitti", root=root, scan_format="kitti", notes=notes)
+
+
+def _kitti_pose_file(root: Path) -> Path | None:
+    """The KITTI pose file of a sequence folder: ``poses.txt``, ``poses/<name>.txt``, the one pose
+    file in ``poses/`` (``*times*`` files aside), or the official ``../../poses/<name>.txt``."""
+    for cand in (root / "poses.txt", root / "poses" / f"{root.name}.txt"):
+        if cand.is_file():
+            return cand
+    folder = root / "poses"
+    if folder.is_dir():
+        found = sorted(f for f in folder.glob("*.txt") if "time" not in f.name.lower())
+        if len(found) == 1:
+            return found[0]
+    official = root.parent.parent / "poses" / f"{root.name}.txt"
+    return official if official.is_file() else None
+
+
+def _kitti_times_file(root: Path) -> Path | None:
+    """``times.txt`` is read by the caller; else the one ``poses/*times*.txt`` (evo's layout)."""
+    folder = root / "poses"
+    if folder.is_dir():
+        found = sorted(f for f in folder.glob("*.txt") if "time" in f.name.lower())
+        if len(found) == 1:
+            return found[0]
+    return None
+
+
+def _kitti_calib_file(root: Path) -> Path | None:
+    """``calib.txt``, else the one readable ``calib*.txt`` in a direct subfolder of ``root``."""
+    if (root / "calib.txt").is_file():
+        return root / "calib.txt"
+    found = sorted(f for f in root.glob("*/calib*.txt") if f.is_file())
+    usable = []
+    for f in found:
+        try:
+            read_kitti_calib(f)
+        except (ValueError, OSError):
+            continue
+        usable.append(f)
+    return usable[0] if len(usable) == 1 else None
 
 
 def _av2_sequence(root: Path) -> FrameSequence:
@@ -455,6 +519,14 @@ def _folder_sequence(root: Path) -> FrameSequence:
     if len(kinds) > 1:
         listed = ", ".join(f"{k}: {v}" for k, v in sorted(kinds.items()))
         raise SequenceError(root, f"mixes scan file types ({listed}); keep one type per sequence folder")
+    if ".npz" in kinds:
+        multi = [f.name for f in files if npz_frame_keys(f)]
+        if multi:
+            raise SequenceError(
+                root, f"holds {len(multi)} multi-frame .npz file(s) ({', '.join(multi[:3])}{', ...' if len(multi) > 3 else ''}); "
+                "each is a sequence of its own sensor and frames of different files are never paired: "
+                "import them with --format frames-npz (the folder imports each file as its own sequence)"
+            )
     files.sort(key=lambda f: _natural_key(f.name))
     numbers = [_trailing_number(_strip_scan_suffix(f.name)) for f in files]
     notes: list[str] = []
@@ -470,12 +542,51 @@ def _folder_sequence(root: Path) -> FrameSequence:
             order = np.argsort(numbers, kind="stable")
             frames = [FrameRef(index=None, path=str(files[k]), timestamp=numbers[k] * scale) for k in order]
             notes.append(f"file names end in large numbers, read as timestamps in {unit}")
+    if all(f.timestamp is None for f in frames):
+        stamps = _meta_json_timestamps(root, len(frames), notes)
+        if stamps is not None:
+            frames = [dataclasses.replace(f, timestamp=t) for f, t in zip(frames, stamps)]
     return FrameSequence(frames, format="folder", root=root, scan_format=None, notes=notes)
+
+
+def _meta_json_timestamps(root: Path, n: int, notes: list[str]) -> list[float] | None:
+    """Frame times from a pointcloudset ``meta.json`` (``"timestamps"``: one ISO date-time or number
+    of seconds per frame, in file order), or None when there is none or it does not fit."""
+    import json
+    from datetime import datetime, timezone
+
+    meta = root / "meta.json"
+    if not meta.is_file():
+        return None
+    try:
+        raw = json.loads(meta.read_text()).get("timestamps")
+    except (OSError, ValueError, AttributeError):
+        notes.append(f"{meta.name} is not a JSON object, so it gives no timestamps")
+        return None
+    if not isinstance(raw, list) or len(raw) != n:
+        if raw is not None:
+            notes.append(f"{meta.name} lists {len(raw) if isinstance(raw, list) else 'no list of'} timestamps "
+                         f"for {n} frames; ignored")
+        return None
+    out = []
+    for v in raw:
+        try:
+            if isinstance(v, (int, float)):
+                out.append(float(v))
+            else:
+                t = datetime.fromisoformat(str(v))
+                out.append((t if t.tzinfo else t.replace(tzinfo=timezone.utc)).timestamp())
+        except ValueError:
+            notes.append(f"{meta.name} timestamp {v!r} is not a date-time; timestamps ignored")
+            return None
+    notes.append(f"timestamps from {meta.name}" + ("" if any(isinstance(v, (int, float)) for v in raw)
+                                                   else " (date-times without a zone read as UTC)"))
+    return out
 
 
 def _frames_npz_sequence(path: Path) -> FrameSequence:
     """A multi-frame npz; reads only the key list and the small per-frame arrays."""
-    keys = _npz_frame_keys(path)
+    keys = npz_frame_keys(path)
     if not keys:
         raise SequenceError(path, "holds no frame arrays named xyz_0, xyz_1, ...")
     ks = sorted(int(_FRAME_KEY.match(k).group(1)) for k in keys)
@@ -538,11 +649,13 @@ def _load_npz_frame(path: str, key: str) -> Scan:
     return scan_from_arrays(path, xyz[:, :3], intensity=intensity, ring=ring)
 
 
-def _npz_frame_keys(path: Path) -> list[str]:
+def npz_frame_keys(path: str | Path) -> list[str]:
+    """The frame arrays (``xyz_0, xyz_1, ...``) of a multi-frame ``.npz``; [] for any other npz.
+    Raises :class:`SequenceError` naming the file when it is not a readable npz."""
     try:
         with np.load(path, allow_pickle=False) as z:
             return [k for k in z.files if _FRAME_KEY.match(k)]
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise SequenceError(path, f"is not a readable .npz file: {exc}") from None
 
 

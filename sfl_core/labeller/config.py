@@ -27,6 +27,10 @@ MOTION_SOLVERS = ("gauss-newton", "adam")
 VERTICAL_MODES = ("ground", "surfaces", "none")
 """How kept boxes get their rise relative to the ego motion (see :attr:`KeepConfig.vertical`)."""
 
+EgoMode = Literal["estimate", "poses", "poses-init"]
+EGO_MODES: tuple[str, ...] = ("estimate", "poses", "poses-init")
+"""Where the fit's ego motion comes from (see :attr:`LabellerConfig.ego_mode`)."""
+
 
 @dataclass(frozen=True)
 class EgoInitConfig:
@@ -456,6 +460,18 @@ class LabellerConfig:
     """Final ego refinement on static rows."""
     movers: MoversConfig = field(default_factory=MoversConfig)
     """The full-resolution pass for the movers the optimisation left."""
+    ego_mode: EgoMode = "poses-init"
+    """Where the ego motion comes from when the pair has a pose ego motion (from the scans'
+    poses, or a pair file's ``ego_T``; ``pose_ego`` of :func:`sfl_core.pipeline.estimate`):
+    "estimate" ignores it and finds the ego motion from the scans alone; "poses" holds it fixed
+    (no initial search, no ego refinement, no polish); "poses-init" starts from it (robust ICP
+    from the pose, then the optimiser and the polish refine it as they refine an estimate). A
+    pair without a pose ego motion is labelled as "estimate" whatever this says, and the fit's
+    ``info["ego"]`` notes it."""
+
+    def __post_init__(self) -> None:
+        if self.ego_mode not in EGO_MODES:
+            raise ValueError(f"ego_mode must be one of {', '.join(EGO_MODES)}, got {self.ego_mode!r}")
 
     def to_dict(self) -> dict:
         """Plain nested dict (JSON-ready)."""
@@ -486,9 +502,10 @@ class LabellerConfig:
             "movers": build(MoversConfig, d.pop("movers", {})),
         }
         seeds = d.pop("seeds", True)
+        ego_mode = d.pop("ego_mode", LabellerConfig.ego_mode)
         if d:
             raise ValueError(f"unknown labeller settings: {', '.join(sorted(d))}")
-        return LabellerConfig(seeds=seeds, **parts)
+        return LabellerConfig(seeds=seeds, ego_mode=ego_mode, **parts)
 
 
 LABELLER_PRESETS: dict[str, LabellerConfig] = {

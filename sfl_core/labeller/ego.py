@@ -17,9 +17,16 @@ nothing) and keeps the best of:
 - robust point-to-plane ICP (open3d, Tukey kernel) with shrinking correspondence distances,
   started from the best coarse hypothesis and from the identity.
 
+Given a pose ego motion (``prior``: from the scans' poses or the pair file), the initial estimate
+starts from it instead: the prior itself and robust ICP from it (with and without the widest
+stage), scored the same way; no coarse search.
+
 The gradient optimiser refines the kept transform together with the boxes. Once the boxes are
 decided, the polish runs a robust point-to-plane ICP of the static rows (ground included by
 default: it pins down height, roll and pitch) from the optimised transform.
+
+:func:`ego_disagreement` measures how far two ego motions are apart (translation in metres,
+rotation angle in degrees), e.g. the poses' and the fit's.
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ import numpy as np
 
 from ..frames import apply_transform
 from ..ops.knn import NNIndex
-from ..ops.so3 import make_transform, settle_transform, yaw_rotation
+from ..ops.so3 import make_transform, se3_compose, se3_inverse, settle_transform, so3_log, yaw_rotation
 from ..types import ScanPair
 from .config import EgoInitConfig, PolishConfig
 from .distance import plane_residual
@@ -79,6 +86,7 @@ def estimate_ego(
     config: EgoInitConfig = EgoInitConfig(),
     tgt_normals: np.ndarray | None = None,
     index: NNIndex | None = None,
+    prior: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict]:
     """Initial ego transform mapping ``src`` into ``tgt``'s frame.
 
@@ -86,6 +94,8 @@ def estimate_ego(
     tgt: (m,3) float32 target points (non-ground), sensor frame of scan 2.
     tgt_normals: (m,3) optional target normals (estimated when absent).
     index: optional KD-tree over ``tgt`` to reuse.
+    prior: (4,4) optional ego motion to start from (source -> target, e.g. from poses): the
+    hypotheses are then the prior and robust ICP from it, not the identity and the coarse search.
     Returns ``(T (4,4) float64, report)`` where report holds the score of every hypothesis family.
     """
     import open3d as o3d
@@ -98,6 +108,26 @@ def estimate_ego(
         from ..preprocess.normals import estimate_normals
 
         tgt_normals = estimate_normals(tgt, knn=config.normals_knn)
+    ps = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src.astype(np.float64)))
+    pt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt.astype(np.float64)))
+    pt.normals = o3d.utility.Vector3dVector(tgt_normals.astype(np.float64))
+    reg = o3d.pipelines.registration
+    criteria = reg.ICPConvergenceCriteria(max_iteration=config.icp_iterations)
+
+    def icp(start: np.ndarray, distances) -> np.ndarray:
+        T = start.copy()
+        for dist in distances:
+            est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
+            T = np.asarray(reg.registration_icp(ps, pt, dist, T, est, criteria).transformation)
+        return T
+
+    if prior is not None:
+        prior = np.asarray(prior, dtype=np.float64)
+        hypotheses = [("prior", prior), ("icp_from_prior", icp(prior, config.icp_distances))]
+        if len(config.icp_distances) > 1:
+            hypotheses.append(("fine_icp_from_prior", icp(prior, config.icp_distances[1:])))
+        return _best(hypotheses, src, index, tgt_normals, tau, {})
+
     rng = np.random.default_rng(0)
     sub = src if len(src) <= config.score_points else src[rng.choice(len(src), config.score_points, replace=False)]
 
@@ -108,20 +138,7 @@ def estimate_ego(
     best_coarse = int(np.argmin(scores))
     report = {"identity": float(scores[0]), "coarse": float(scores[best_coarse])}
 
-    ps = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src.astype(np.float64)))
-    pt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt.astype(np.float64)))
-    pt.normals = o3d.utility.Vector3dVector(tgt_normals.astype(np.float64))
-    reg = o3d.pipelines.registration
-    criteria = reg.ICPConvergenceCriteria(max_iteration=config.icp_iterations)
-
     hypotheses = [("identity", np.eye(4)), ("coarse", cands[best_coarse])]
-    def icp(start: np.ndarray, distances) -> np.ndarray:
-        T = start.copy()
-        for dist in distances:
-            est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
-            T = np.asarray(reg.registration_icp(ps, pt, dist, T, est, criteria).transformation)
-        return T
-
     start = cands[best_coarse]
     T = icp(start, config.icp_distances)
     hypotheses.append(("icp_from_coarse", T))
@@ -135,7 +152,13 @@ def estimate_ego(
     left = np.linalg.norm(rel[:2, 3]) > step or abs(np.arctan2(rel[1, 0], rel[0, 0])) > turn
     if config.fine_from_coarse and len(config.icp_distances) > 1 and left:
         hypotheses.append(("fine_icp_from_coarse", icp(start, config.icp_distances[1:])))
+    return _best(hypotheses, src, index, tgt_normals, tau, report)
 
+
+def _best(hypotheses: list[tuple[str, np.ndarray]], src: np.ndarray, index: NNIndex, tgt_normals: np.ndarray,
+          tau: float, report: dict) -> tuple[np.ndarray, dict]:
+    """The hypothesis with the lowest :func:`robust_score` on every source point, and ``report``
+    with each one's score (``NAME_full``) and the ``chosen`` name."""
     best_name, best_T, best_score = "", np.eye(4), np.inf
     for name, T in hypotheses:
         s = robust_score(T, src, index, tgt_normals, tau)
@@ -144,6 +167,18 @@ def estimate_ego(
             best_name, best_T, best_score = name, T, s
     report["chosen"] = best_name
     return settle_transform(best_T), report
+
+
+def ego_disagreement(T_ref: np.ndarray, T: np.ndarray) -> tuple[float, float]:
+    """How far apart two ego motions (4,4), both source -> target, are: ``(translation m,
+    rotation deg)`` of ``inv(T_ref) @ T``.
+
+    The translation is ``|t - t_ref|`` (the relative transform's translation is that vector
+    rotated by ``R_ref^T``, so its length is the same), the rotation the angle of
+    ``R_ref^T R`` (:func:`~sfl_core.ops.so3.so3_log`), in [0, 180].
+    """
+    delta = se3_compose(se3_inverse(T_ref), T)
+    return float(np.linalg.norm(delta[:3, 3])), float(np.degrees(np.linalg.norm(so3_log(delta[:3, :3]))))
 
 
 def off_plane_part(delta: np.ndarray) -> np.ndarray:

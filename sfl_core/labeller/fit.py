@@ -15,6 +15,13 @@ Conventions (column vectors, metres, source frame, see the README):
 - ``ground1 (N,)`` bool, optional: the source rows the labeller took as ground (its own ground
   fit, over every row of the source file); None for fits made elsewhere or stored without it.
 
+``info`` (JSON) holds what the run found besides the arrays; ``info["ego"]`` says where the ego
+motion came from: ``mode`` used (``estimate``, ``poses``, ``poses-init``), the ``requested`` one,
+a ``note`` when they differ, the pose ego motion ``pose_T`` (4x4 nested list or None) and the
+final ego motion's disagreement with it, ``dt_m`` (metres) and ``drot_deg`` (degrees), None
+without a pose (see :func:`sfl_core.labeller.ego.ego_disagreement`). Fits made before it have
+no ``ego`` entry.
+
 File format: one ``.npz`` holding the arrays plus a JSON string ``meta`` (format version, config,
 loss history, timings); :func:`save_fit` writes the config again as a ``.json`` file beside it for
 people to read. Loading checks the version. ``ground1`` is stored as the array ``ground1`` when the

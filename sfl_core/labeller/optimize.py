@@ -335,7 +335,7 @@ class _Terms:
 
 
 def _setup(src, src_normals, tgt, tgt_normals, ego_T0, anchors, init_motion, init_logit, config, index, sensor,
-           fov) -> tuple[_Problem, _Params]:
+           fov, fix_ego=False) -> tuple[_Problem, _Params]:
     """Tensors and initial parameters of one optimisation (see ``optimize_motion``)."""
     K = len(anchors)
     f32 = torch.float32
@@ -365,8 +365,8 @@ def _setup(src, src_normals, tgt, tgt_normals, ego_T0, anchors, init_motion, ini
     m0 = np.zeros((K, 3)) if init_motion is None else np.asarray(init_motion, dtype=np.float64).reshape(K, 3)
     l0 = np.full(K, config.initial_logit) if init_logit is None else np.asarray(init_logit, dtype=np.float64)
     params = _Params(
-        w_e=torch.zeros(3, dtype=f32, requires_grad=True),
-        t_e=torch.zeros(3, dtype=f32, requires_grad=True),
+        w_e=torch.zeros(3, dtype=f32, requires_grad=not fix_ego),
+        t_e=torch.zeros(3, dtype=f32, requires_grad=not fix_ego),
         off=torch.zeros(K, 3, dtype=f32, requires_grad=True),
         logsize=torch.zeros(K, 3, dtype=f32, requires_grad=True),
         dyaw=torch.zeros(K, dtype=f32, requires_grad=True),
@@ -377,11 +377,12 @@ def _setup(src, src_normals, tgt, tgt_normals, ego_T0, anchors, init_motion, ini
     return prob, params
 
 
-def _optimizer(params: _Params, config: OptimizeConfig) -> tuple[Adam, list[float]]:
+def _optimizer(params: _Params, config: OptimizeConfig, fix_ego: bool = False) -> tuple[Adam, list[float]]:
     """Adam over the parameter groups, and each group's base learning rate (the project's own
-    Adam: ``torch.optim`` costs 1.5 s of imports on a process's first fit, see :mod:`sfl_core.ops.adam`)."""
-    groups = [
-        {"params": [params.w_e, params.t_e], "lr": config.lr_ego},
+    Adam: ``torch.optim`` costs 1.5 s of imports on a process's first fit, see :mod:`sfl_core.ops.adam`);
+    ``fix_ego`` leaves the ego motion out."""
+    groups = [] if fix_ego else [{"params": [params.w_e, params.t_e], "lr": config.lr_ego}]
+    groups += [
         {"params": [params.off, params.logsize, params.dyaw], "lr": config.lr},
         {"params": [params.logit], "lr": config.lr_logit},
     ]
@@ -581,6 +582,7 @@ def optimize_motion(
     step_every: int = 10,
     sensor: tuple[float, float, float] = (0.0, 0.0, 0.0),
     fov: tuple[np.ndarray, float] | None = None,
+    fix_ego: bool = False,
 ) -> OptimizeResult:
     """Optimise everything for one pair.
 
@@ -594,14 +596,16 @@ def optimize_motion(
     sensor: (3,) the lidar's position in the source frame (and, the same offset, in the target's).
     fov: what the target's lidar covered (``distance.vertical_fov``): (lowest elevation per
     azimuth sector (B,), highest) in radians, for ``config.hidden_cost``; None = no limit.
+    fix_ego: hold the ego motion at ``ego_T0`` (only the boxes are optimised; the result's
+    ``ego_T`` is ``ego_T0`` to float32 precision).
     """
     n, K = len(src), len(anchors)
     if n == 0 or len(tgt) == 0:
         raise ValueError("optimisation needs non-empty source and target clouds")
     index = index or NNIndex(tgt.astype(np.float64))
     prob, params = _setup(src, src_normals, tgt, tgt_normals, ego_T0, anchors, init_motion, init_logit, config,
-                          index, sensor, fov)
-    opt, base_lr = _optimizer(params, config)
+                          index, sensor, fov, fix_ego)
+    opt, base_lr = _optimizer(params, config, fix_ego)
     empty = torch.zeros((K, 0), dtype=torch.long)
     match = _Matches(cand=empty, valid=torch.zeros((K, 0), dtype=torch.bool), safe=empty,
                      idx_bg=torch.zeros(n, dtype=torch.long), idx_fg=empty)
@@ -630,8 +634,9 @@ def optimize_motion(
         terms = _losses(prob, params, match, Se, Ne, boxes, Re, moved)
 
         opt.zero_grad()
-        terms.total.backward()
-        opt.step()
+        if terms.total.requires_grad:  # not with the ego motion held and no boxes
+            terms.total.backward()
+            opt.step()
         value = float(terms.total.detach())
         history.append(value)
         it_done = it + 1

@@ -50,4 +50,4 @@ def create_fit(state: StateDep, project: str, pair_id: PairId, body: OptimiseCre
     """Re-optimise the pair in the background (a job; streamed live to the 3D view when it shows
     this pair). 409 while another labelling run on the project is alive."""
     body = body or OptimiseCreate()
-    return state.jobs.start_optimise(project, pair_id, preset=body.preset, iterations=body.iterations)
+    return state.jobs.start_optimise(project, pair_id, preset=body.preset, iterations=body.iterations, ego_mode=body.ego)

@@ -37,7 +37,8 @@ def create_label_job(state: StateDep, project: str, body: LabelJobCreate | None 
     """Auto-label the pending pairs (or ``pair_ids``) in the background. 409 while another
     labelling run on the project is alive."""
     body = body or LabelJobCreate()
-    return state.jobs.start_label(project, preset=body.preset, pair_ids=body.pair_ids, redo=body.redo, limit=body.limit)
+    return state.jobs.start_label(project, preset=body.preset, pair_ids=body.pair_ids, redo=body.redo, limit=body.limit,
+                                  ego_mode=body.ego)
 
 
 @router.post("/{job_id}/cancel", response_model=JobPublic)

@@ -1,14 +1,27 @@
-"""The HTML pages (plain files from ``static/``; everything they show comes from ``/api``)."""
+"""The HTML pages (plain files in the package data folder ``app/web/static/``; everything they
+show comes from ``/api``)."""
 
 from __future__ import annotations
 
+from importlib import resources
 from pathlib import Path
 
 from fastapi import APIRouter
 from fastapi.responses import FileResponse
 
-STATIC_DIR = Path(__file__).resolve().parents[3] / "static"
-"""The folder of the pages, scripts and styles."""
+
+def static_dir() -> Path:
+    """The folder of the pages, scripts and styles, found through the installed ``app.web`` package
+    (the source tree under an editable install, site-packages under a wheel)."""
+    folder = resources.files("app.web") / "static"
+    if not isinstance(folder, Path) or not folder.is_dir():
+        raise RuntimeError(f"the web pages are not installed as a folder ({folder}); reinstall sfl "
+                           "from a wheel or with `pip install -e .`")
+    return folder
+
+
+STATIC_DIR = static_dir()
+"""The folder of the pages, scripts and styles (package data of ``app.web``)."""
 
 router = APIRouter(include_in_schema=False)
 

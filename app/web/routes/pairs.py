@@ -16,6 +16,17 @@ from .schemas import FitEdit, NextPair, OpenView, PairPage
 
 router = APIRouter(prefix="/api/projects/{project}/pairs", tags=["pairs"], responses=ERROR_RESPONSES)
 
+EGO_KEYS = ("ego_mode", "ego_dt_m", "ego_drot_deg", "ego_flag")
+"""The current fit's ego-motion columns each pair row carries (see :meth:`app.store.FitTable.get`)."""
+
+
+def _with_ego(store, rows: list[dict]) -> list[dict]:
+    """``rows`` (pairs) with their current fit's :data:`EGO_KEYS` (None without a fit)."""
+    ego = store.fits.ego_of(r["fit_id"] for r in rows)
+    for r in rows:
+        r.update({k: ego.get(r["fit_id"], {}).get(k) for k in EGO_KEYS})
+    return rows
+
 PairId = Annotated[int, Path(ge=1, le=2**62, description="Pair id.")]
 SortKey = Literal[tuple(SORT_KEYS)]  # type: ignore[valid-type]
 
@@ -40,21 +51,26 @@ def read_pairs(
     where = PairFilter(status=status or None, has_gt=has_gt, quality_min=quality_min, quality_max=quality_max,
                        epe_min=epe_min, epe_max=epe_max, name=q)
     rows, total = store.pairs.page(where, sort=sort, descending=desc, limit=limit, offset=offset)
-    return {"items": rows, "total": total, "limit": limit, "offset": offset, "sort": sort, "desc": desc}
+    return {"items": _with_ego(store, rows), "total": total, "limit": limit, "offset": offset, "sort": sort, "desc": desc}
 
 
 @router.get("/next", response_model=NextPair)
 def read_next_pair(store: StoreDep, after: Annotated[int | None, Query(ge=1, le=2**62)] = None) -> dict:
     """The labelled, unreviewed pair with the worst quality score (pairs whose score could not be
     computed first), skipping ``after`` (the pair on screen)."""
-    return {"pair": store.pairs.next_to_review(after=after)}
+    pair = store.pairs.next_to_review(after=after)
+    return {"pair": None if pair is None else _with_ego(store, [pair])[0]}
 
 
 @router.get("/{pair_id}")
 def read_pair(store: StoreDep, pair_id: PairId) -> dict:
-    """One pair with its two frames, current fit (with GT metrics when the pair has ground truth)
-    and latest review."""
-    return store.pairs.get(pair_id)
+    """One pair with its two frames, current fit (with GT metrics when the pair has ground truth,
+    and where its ego motion came from), latest review, and the current fit's ``ego_mode``,
+    ``ego_dt_m``, ``ego_drot_deg`` and ``ego_flag`` (set when the pair needs a look at its poses)."""
+    row = store.pairs.get(pair_id)
+    fit = row["fit"] or {}
+    row.update({k: fit.get(k) for k in EGO_KEYS})
+    return row
 
 
 @router.post("/{pair_id}/view")

@@ -18,6 +18,11 @@ MAX_ROW_ID = 2**62
 RowId = Annotated[int, Field(ge=1, le=MAX_ROW_ID)]
 
 
+EgoMode = Literal["estimate", "poses", "poses-init"]
+EGO_DESCRIPTION = ("ego motion: estimate (from the scans alone), poses (the poses' ego motion, held fixed) or "
+                   "poses-init (the poses' refined by the labeller); a pair without poses falls back to estimate")
+
+
 class _Row(BaseModel):
     model_config = ConfigDict(extra="allow")
 
@@ -41,6 +46,14 @@ class PairPublic(_Row):
                                                  "(pairs with GT classes and ego motion; lower is better)")
     error: str | None = None
     updated_at: str
+    ego_mode: str | None = Field(None, description="where the current fit's ego motion came from: estimate, poses "
+                                                   "or poses-init")
+    ego_dt_m: float | None = Field(None, description="how far the current fit's ego translation is from the "
+                                                     "poses', m (pairs with poses)")
+    ego_drot_deg: float | None = Field(None, description="the angle between the current fit's ego rotation and "
+                                                         "the poses', degrees (pairs with poses)")
+    ego_flag: str | None = Field(None, description="set when that disagreement is large: the pair needs a "
+                                                   "reviewer's look at its poses and fit")
 
 
 class PairPage(BaseModel):
@@ -174,6 +187,7 @@ class LabelJobCreate(BaseModel):
     pair_ids: list[RowId] | None = Field(None, min_length=1, max_length=100_000)
     redo: bool = Field(False, description="also relabel pairs that already have a fit")
     limit: int | None = Field(None, ge=1, le=10**9, description="label at most this many (lowest ids first)")
+    ego: EgoMode = Field("poses-init", description=EGO_DESCRIPTION)
 
 
 class OptimiseCreate(BaseModel):
@@ -182,6 +196,7 @@ class OptimiseCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
     preset: str | None = None
     iterations: int | None = Field(None, ge=1, le=5000, description="override of the optimiser's iteration count")
+    ego: EgoMode = Field("poses-init", description=EGO_DESCRIPTION)
 
 
 class ExportCreate(BaseModel):
@@ -194,7 +209,7 @@ class ExportCreate(BaseModel):
     augment: str = "paper"
     points: Union[Annotated[int, Field(ge=0, le=1_000_000)], Literal["all"]] = Field(
         8192, description="source rows per sample, or 'all' for every row of the scoring region (0 means all too)")
-    format: Literal["npz", "kitti-sf"] = "npz"
+    format: Literal["npz", "kitti-sf", "opensceneflow", "av2"] = "npz"
     seed: int = Field(0, ge=0, le=2**32 - 1)
     overwrite: bool = False
 

@@ -177,6 +177,9 @@ function render(p) {
   dl("fit", fit ? [
     ["fit", `#${fit.id} (${fit.state})`], ["preset", fit.preset], ["final loss", fmt(fit.final_loss, 4)],
     ["boxes", `${fit.n_boxes ?? "–"} (${fit.n_kept ?? "–"} kept)`], ["moving rows", fit.n_dynamic ?? "–"],
+    ["ego motion", (fit.ego_mode ?? "–") + (fit.ego_dt_m === null || fit.ego_dt_m === undefined ? ""
+      : ` (${fmt(fit.ego_dt_m)} m, ${fmt(fit.ego_drot_deg, 2)} deg from the poses')`)
+      + (fit.ego_flag ? ` · check poses: ${fit.ego_flag}` : "")],
     ["time", fit.seconds === null ? "–" : `${fmt(fit.seconds, 1)} s`], ["finished", (fit.finished_at || "").replace("T", " ").slice(0, 19)],
   ] : [["fit", "none yet (auto-label the project or re-optimise)"]]);
   const m = (fit && fit.metrics) || {};
@@ -193,6 +196,10 @@ function render(p) {
         ...classes.map(([name, k]) => [`  ${name}`, fmt(m[k])]),
         ["three-way FD / FS / BS", `${fmt(m.epe_fg_dynamic)} / ${fmt(m.epe_fg_static)} / ${fmt(m.epe_bg_static)} m`]);
     }
+  } else if (p.flow_kind === "ego-only") {
+    rows.push(["ego EPE", `${fmt(p.epe3d)} m (against ego-motion-only flow: moving objects are wrong in it; not ground truth)`]);
+  } else if (p.flow_kind === "pseudo") {
+    rows.push(["pseudo EPE", `${fmt(p.epe3d)} m (agreement with someone's pseudo-labels; not ground truth)`]);
   } else rows.push(["ground truth", "none"]);
   dl("scores", rows);
   const r = p.review;

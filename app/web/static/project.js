@@ -29,7 +29,9 @@ async function loadSummary(withJobs = true) {
     onclick: () => { view.status = view.status === st ? "" : st; view.offset = 0; syncFilters(); refresh(); },
   }, el("div", { class: "n" }, s.counts[st]), el("div", { class: "muted" }, st))));
   document.getElementById("means").textContent =
-    `${s.pairs} pairs, ${s.with_gt} with ground truth · mean quality ${fmt(s.mean_quality)} m · mean EPE3D ${fmt(s.mean_epe3d)} m · ` +
+    `${s.pairs} pairs, ${s.with_gt} with ground truth · mean quality ${fmt(s.mean_quality)} m · mean EPE3D ${fmt(s.mean_epe3d)} m (ground truth) · ` +
+    (s.with_ego ? `mean ego EPE ${fmt(s.mean_ego_epe3d)} m (${s.with_ego} pairs with ego-motion-only flow) · ` : "") +
+    (s.with_pseudo ? `mean pseudo EPE ${fmt(s.mean_pseudo_epe3d)} m (${s.with_pseudo} pairs with pseudo-labels) · ` : "") +
     (s.mdyn === null || s.mdyn === undefined ? "" : `mDyn ${fmt(s.mdyn)} (AV2 challenge, pooled) · `) +
     `${s.reviews} reviews · ${s.exports} exports`;
   const pending = s.counts.new + s.counts.failed;
@@ -100,6 +102,12 @@ function syncFilters() {
   for (const c of document.querySelectorAll(".card")) c.classList.toggle("active", c.dataset.status === view.status);
 }
 
+// A pair's EPE is against its own flow: ground truth, ego-motion-only flow ("ego EPE") or someone's
+// pseudo-labels ("pseudo EPE"); the flow column says which.
+const FLOW_NAMES = { gt: "gt", "ego-only": "ego", pseudo: "pseudo", none: "" };
+const FLOW_TITLES = { gt: "ground truth", "ego-only": "ego-motion-only flow: its EPE is an ego EPE, wrong on moving objects",
+  pseudo: "someone's pseudo-labels: its EPE is agreement, not accuracy" };
+
 async function loadPairs() {
   const p = new URLSearchParams({ sort: view.sort, desc: String(view.desc), limit: String(view.limit), offset: String(view.offset) });
   if (view.status) p.set("status", view.status);
@@ -112,10 +120,12 @@ async function loadPairs() {
   body.replaceChildren(...page.items.map((r) => el("tr", { class: "row", "data-pair": r.id },
     el("td", { class: "num" }, r.id),
     el("td", {}, el("a", { class: "pair", href: `/projects/${encodeURIComponent(project)}/pairs/${r.id}` }, r.name)),
-    el("td", {}, el("span", { class: `badge ${r.status}` }, r.status)),
+    el("td", {}, el("span", { class: `badge ${r.status}` }, r.status),
+      r.ego_flag ? el("span", { class: "badge ego-flag", title: r.ego_flag }, "check poses") : ""),
     el("td", { class: "num" }, fmt(r.quality)), el("td", { class: "num" }, fmt(r.epe3d)),
     el("td", { class: "num" }, fmt(r.mdyn)),
-    el("td", {}, r.has_gt ? "yes" : ""), el("td", { class: "muted" }, r.preset),
+    el("td", { class: "flow-kind", title: FLOW_TITLES[r.flow_kind] || "" }, FLOW_NAMES[r.flow_kind] ?? r.flow_kind),
+    el("td", { class: "muted" }, r.preset),
     el("td", { class: "muted" }, (r.updated_at || "").replace("T", " ").slice(0, 19)))));
   if (!page.items.length) body.append(el("tr", {}, el("td", { colspan: "9", class: "muted" }, "No pair matches.")));
   const pages = Math.max(1, Math.ceil(page.total / view.limit));
