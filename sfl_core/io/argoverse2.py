@@ -14,9 +14,9 @@ import numpy as np
 
 from ..errors import ScanFormatError
 from ..types import Scan
+from .arrow import XYZ_COLUMNS as AV2_XYZ_COLUMNS
+from .arrow import check_xyz_columns, is_numeric
 from .scan import check_scan_file, scan_from_arrays
-
-AV2_XYZ_COLUMNS = ("x", "y", "z")
 
 
 def av2_timestamp(stem: str) -> float | None:
@@ -43,19 +43,11 @@ def read_av2_feather(path: str | os.PathLike) -> Scan:
         raise ScanFormatError(p, f"could not be read as a Feather (Arrow IPC) table: {e}") from None
 
     names = table.column_names
-    missing = [c for c in AV2_XYZ_COLUMNS if c not in names]
-    if missing:
-        raise ScanFormatError(
-            p, f"is missing column(s) {', '.join(missing)}; it has {', '.join(names) or 'no columns'}"
-        )
+    check_xyz_columns(p, table.schema)
 
     def numeric(name: str) -> bool:
-        t = table.schema.field(name).type
-        return pa.types.is_floating(t) or pa.types.is_integer(t)
+        return is_numeric(table.schema, name)
 
-    for c in AV2_XYZ_COLUMNS:
-        if not numeric(c):
-            raise ScanFormatError(p, f"column {c} has type {table.schema.field(c).type}, expected numbers")
     if table.num_rows == 0:
         raise ScanFormatError(p, "contains no points")
 

@@ -16,9 +16,9 @@ import numpy as np
 
 from ..errors import ScanFormatError
 from ..types import Scan
+from .arrow import XYZ_COLUMNS as PARQUET_XYZ_COLUMNS
+from .arrow import check_xyz_columns, is_numeric
 from .scan import check_scan_file, scan_from_arrays
-
-PARQUET_XYZ_COLUMNS = ("x", "y", "z")
 _INTENSITY_COLUMNS = ("intensity", "i", "reflectance", "reflectivity")
 _RING_COLUMNS = ("ring", "laser_number")
 
@@ -37,22 +37,10 @@ def read_parquet_scan(path: str | os.PathLike) -> Scan:
         schema = pq.read_schema(p)
     except (pa.ArrowException, OSError, ValueError) as e:
         raise ScanFormatError(p, f"could not be read as a Parquet file: {e}") from None
+    check_xyz_columns(p, schema)
     names = schema.names
-    missing = [c for c in PARQUET_XYZ_COLUMNS if c not in names]
-    if missing:
-        raise ScanFormatError(
-            p, f"is missing point column(s) {', '.join(missing)}; it has {', '.join(names) or 'no columns'}"
-        )
-
-    def numeric(name: str) -> bool:
-        t = schema.field(name).type
-        return pa.types.is_floating(t) or pa.types.is_integer(t)
-
-    for c in PARQUET_XYZ_COLUMNS:
-        if not numeric(c):
-            raise ScanFormatError(p, f"column {c} has type {schema.field(c).type}, expected numbers")
-    intensity_col = next((c for c in _INTENSITY_COLUMNS if c in names and numeric(c)), None)
-    ring_col = next((c for c in _RING_COLUMNS if c in names and numeric(c)), None)
+    intensity_col = next((c for c in _INTENSITY_COLUMNS if c in names and is_numeric(schema, c)), None)
+    ring_col = next((c for c in _RING_COLUMNS if c in names and is_numeric(schema, c)), None)
     wanted = [*PARQUET_XYZ_COLUMNS, *(c for c in (intensity_col, ring_col) if c)]
     try:
         table = pq.read_table(p, columns=wanted)
