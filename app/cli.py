@@ -432,13 +432,14 @@ def status(
     if s["mean_quality"] is not None:
         lines.append(f"mean quality {s['mean_quality']:.3f} m (mean distance of the warped source to the target; lower is better)")
     if s["mean_epe3d"] is not None:
-        lines.append(f"mean EPE3D {s['mean_epe3d']:.3f} m (ground truth, {s['with_gt']} pairs)")
+        lines.append(f"mean EPE3D {s['mean_epe3d']:.3f} m (ground truth; {s['scored_gt']} scored of "
+                     f"{s['with_gt']} pairs with it)")
     if s["mean_ego_epe3d"] is not None:
-        lines.append(f"mean ego EPE {s['mean_ego_epe3d']:.3f} m (against ego-motion-only flow, {s['with_ego']} pairs; "
-                     "moving objects are wrong in that flow, so this is not ground-truth EPE)")
+        lines.append(f"mean ego EPE {s['mean_ego_epe3d']:.3f} m (against ego-motion-only flow, {s['scored_ego']} scored "
+                     f"of {s['with_ego']} pairs; moving objects are wrong in that flow, so this is not ground-truth EPE)")
     if s["mean_pseudo_epe3d"] is not None:
         lines.append(f"mean pseudo EPE {s['mean_pseudo_epe3d']:.3f} m (agreement with someone's pseudo-labels, "
-                     f"{s['with_pseudo']} pairs; not ground truth)")
+                     f"{s['scored_pseudo']} scored of {s['with_pseudo']} pairs; not ground truth)")
     if s["challenge"] is not None:
         c = s["challenge"]
         per_class = ", ".join(f"{k} {_fmt(v['dynamic'])}" for k, v in c["classes"].items() if k != "BACKGROUND")

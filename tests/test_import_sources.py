@@ -267,7 +267,8 @@ def test_ground_truth_ego_only_and_pseudo_flow_are_three_figures(tmp_path, tiny)
         assert (s["with_gt"], s["with_ego"], s["with_pseudo"]) == (1, 1, 1)
         assert (s["mean_epe3d"], s["mean_ego_epe3d"], s["mean_pseudo_epe3d"]) == (0.1, 0.5, 0.9)
     res = runner.invoke(app, ["status", str(tmp_path / "p")])
-    assert "mean EPE3D 0.100 m (ground truth, 1 pairs)" in res.output and "mean ego EPE 0.500" in res.output
+    assert "mean EPE3D 0.100 m (ground truth; 1 scored of 1 pairs with it)" in res.output
+    assert "mean ego EPE 0.500 m (against ego-motion-only flow, 1 scored of 1 pairs" in res.output
     res = runner.invoke(app, ["pairs", str(tmp_path / "p")])
     lines = {line.split()[1]: line.split() for line in res.output.splitlines()[1:-1]}
     assert lines["ego"][4] == "ego" and lines["gt"][4] == "gt" and lines["pseudo"][4] == "pseudo"

@@ -266,8 +266,8 @@ class Store:
         Keys: ``project``, ``path``, ``db_schema_version``, ``pairs`` (total), ``frames``, ``counts``
         (by status), ``with_gt`` / ``with_ego`` / ``with_pseudo`` (pairs by the kind of their flow),
         ``mean_quality``, ``mean_epe3d`` (ground truth only), ``mean_ego_epe3d`` (against ego-only
-        flow) and ``mean_pseudo_epe3d`` (against pseudo-labels), each over pairs with a current fit,
-        None when none; ``edited`` (pairs whose current fit is a reviewer's edit), ``challenge``
+        flow) and ``mean_pseudo_epe3d`` (against pseudo-labels), each over the ``scored_gt`` /
+        ``scored_ego`` / ``scored_pseudo`` pairs with a current fit, None when none; ``edited`` (pairs whose current fit is a reviewer's edit), ``challenge``
         (the Argoverse 2 challenge metric pooled over the pairs
         that have it, :meth:`PairTable.challenge`, or None), ``mdyn`` (its mean dynamic error, or
         None), ``fits``, ``label_sets``, ``reviews``, ``exports``, ``failed`` (count),
@@ -292,6 +292,7 @@ class Store:
             "with_ego": agg["with_ego"], "with_pseudo": agg["with_pseudo"],
             "mean_quality": agg["mean_quality"], "mean_epe3d": agg["mean_epe3d"],
             "mean_ego_epe3d": agg["mean_ego_epe3d"], "mean_pseudo_epe3d": agg["mean_pseudo_epe3d"],
+            "scored_gt": agg["scored_gt"], "scored_ego": agg["scored_ego"], "scored_pseudo": agg["scored_pseudo"],
             "edited": agg["edited"],
             "mdyn": None if challenge is None else challenge["mdyn"], "challenge": challenge,
             "fits": n["fits"],

@@ -156,13 +156,17 @@ class PairTable(Table):
 
     def aggregate(self) -> dict:
         """``{"pairs", "with_gt", "with_ego", "with_pseudo", "mean_quality", "mean_epe3d",
-        "mean_ego_epe3d", "mean_pseudo_epe3d", "with_mdyn", "edited"}`` over every pair. The three
+        "mean_ego_epe3d", "mean_pseudo_epe3d", "scored_gt", "scored_ego", "scored_pseudo",
+        "with_mdyn", "edited"}`` over every pair (scored_*: the pairs each mean is over). The three
         flow kinds are kept apart: ``mean_epe3d`` is over ground-truth pairs only, ``mean_ego_epe3d``
         over pairs with ego-only flow, ``mean_pseudo_epe3d`` over pairs with someone's pseudo-labels
         (means over the pairs that have the figure; None when none has; with_mdyn: pairs whose
         current fit has the challenge metric; edited: pairs whose current fit is a reviewer's edit)."""
         row = self._one("SELECT count(*) AS pairs, sum(p.flow_kind = 'gt') AS g, sum(p.flow_kind = 'ego-only') AS eg, "
                         "sum(p.flow_kind = 'pseudo') AS ps, avg(p.quality) AS q, "
+                        "sum(p.flow_kind = 'gt' AND p.epe3d IS NOT NULL) AS sg, "
+                        "sum(p.flow_kind = 'ego-only' AND p.epe3d IS NOT NULL) AS se, "
+                        "sum(p.flow_kind = 'pseudo' AND p.epe3d IS NOT NULL) AS sp, "
                         "avg(CASE WHEN p.flow_kind = 'gt' THEN p.epe3d END) AS e, "
                         "avg(CASE WHEN p.flow_kind = 'ego-only' THEN p.epe3d END) AS ee, "
                         "avg(CASE WHEN p.flow_kind = 'pseudo' THEN p.epe3d END) AS pe, count(p.mdyn) AS m, "
@@ -170,7 +174,8 @@ class PairTable(Table):
                         "FROM pairs p")
         return {"pairs": row["pairs"], "with_gt": row["g"] or 0, "with_ego": row["eg"] or 0,
                 "with_pseudo": row["ps"] or 0, "mean_quality": row["q"], "mean_epe3d": row["e"],
-                "mean_ego_epe3d": row["ee"], "mean_pseudo_epe3d": row["pe"], "with_mdyn": row["m"],
+                "mean_ego_epe3d": row["ee"], "mean_pseudo_epe3d": row["pe"], "scored_gt": row["sg"] or 0,
+                "scored_ego": row["se"] or 0, "scored_pseudo": row["sp"] or 0, "with_mdyn": row["m"],
                 "edited": row["ed"] or 0}
 
     def challenge_sums(self, key: str = "buckets") -> list[dict]:

@@ -29,9 +29,9 @@ async function loadSummary(withJobs = true) {
     onclick: () => { view.status = view.status === st ? "" : st; view.offset = 0; syncFilters(); refresh(); },
   }, el("div", { class: "n" }, s.counts[st]), el("div", { class: "muted" }, st))));
   document.getElementById("means").textContent =
-    `${s.pairs} pairs, ${s.with_gt} with ground truth · mean quality ${fmt(s.mean_quality)} m · mean EPE3D ${fmt(s.mean_epe3d)} m (ground truth) · ` +
-    (s.with_ego ? `mean ego EPE ${fmt(s.mean_ego_epe3d)} m (${s.with_ego} pairs with ego-motion-only flow) · ` : "") +
-    (s.with_pseudo ? `mean pseudo EPE ${fmt(s.mean_pseudo_epe3d)} m (${s.with_pseudo} pairs with pseudo-labels) · ` : "") +
+    `${s.pairs} pairs, ${s.with_gt} with ground truth · mean quality ${fmt(s.mean_quality)} m · mean EPE3D ${fmt(s.mean_epe3d)} m (ground truth, ${s.scored_gt} scored) · ` +
+    (s.with_ego ? `mean ego EPE ${fmt(s.mean_ego_epe3d)} m (${s.scored_ego} of ${s.with_ego} pairs with ego-motion-only flow) · ` : "") +
+    (s.with_pseudo ? `mean pseudo EPE ${fmt(s.mean_pseudo_epe3d)} m (${s.scored_pseudo} of ${s.with_pseudo} pairs with pseudo-labels) · ` : "") +
     (s.mdyn === null || s.mdyn === undefined ? "" : `mDyn ${fmt(s.mdyn)} (AV2 challenge, pooled) · `) +
     `${s.reviews} reviews · ${s.exports} exports`;
   const pending = s.counts.new + s.counts.failed;
