@@ -324,3 +324,52 @@ def test_inspect_reads_a_recording_as_a_sequence_and_one_array_by_key(tmp_path, 
     assert res.exit_code == 0 and f"rows {len(tiny[0].pc2)}" in res.output
     res = runner.invoke(app, ["inspect", str(rec), "--key", "lidar"])
     assert res.exit_code == 2 and "rec_frames.npz" in res.output and "no array 'lidar'" in res.output
+
+
+def test_nuscenes_sweeps_get_their_lidar_poses_from_the_tables_above(tmp_path, tiny):
+    from scipy.spatial.transform import Rotation
+
+    from sfl_core.io import load_sequence
+
+    root = tmp_path / "nuscenes"
+    sweeps = root / "sweeps" / "LIDAR_TOP"
+    sweeps.mkdir(parents=True)
+    names = [f"n008-2018-08-01-15-16-36-0400__LIDAR_TOP__15331516035{k}7590.pcd.bin" for k in (4, 5)]
+    for name, pts in zip(names, (tiny[0].pc1, tiny[0].pc2)):
+        np.column_stack([pts, np.zeros((len(pts), 2), np.float32)]).astype(np.float32).tofile(sweeps / name)
+    assert "no nuScenes tables" in load_sequence(sweeps, format="nuscenes").notes[0]
+
+    def quat(yaw_deg):
+        x, y, z, w = Rotation.from_euler("z", yaw_deg, degrees=True).as_quat()
+        return [w, x, y, z]
+
+    tables = root / "v1.0-mini"
+    tables.mkdir()
+    ego = [{"token": f"e{k}", "translation": [10.0 + k, 2.0, 0.0], "rotation": quat(3.0 * k)} for k in (0, 1)]
+    calib = [{"token": "c", "sensor_token": "s", "translation": [0.9, 0.0, 1.8], "rotation": quat(-90.0)}]
+    data = [{"token": f"d{k}", "ego_pose_token": f"e{k}", "calibrated_sensor_token": "c",
+             "filename": f"sweeps/LIDAR_TOP/{names[k]}"} for k in (0, 1)]
+    data.append({"token": "cam", "ego_pose_token": "e0", "calibrated_sensor_token": "c",
+                 "filename": "samples/CAM_FRONT/x.jpg"})
+    for name, rows in (("ego_pose.json", ego), ("calibrated_sensor.json", calib), ("sample_data.json", data)):
+        (tables / name).write_text(json.dumps(rows))
+    seq = load_sequence(sweeps, format="nuscenes")
+    assert "poses of 2 of 2 sweeps" in seq.notes[0]
+
+    def T(rec):
+        M = np.eye(4)
+        w, x, y, z = rec["rotation"]
+        M[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
+        M[:3, 3] = rec["translation"]
+        return M
+
+    for k in (0, 1):
+        assert np.allclose(seq.frames[k].pose, T(ego[k]) @ T(calib[0]))
+    with Store.create(tmp_path / "p") as store:
+        r = import_source(store, sweeps)
+        assert r.format == "nuscenes" and store.pairs.select()[0]["preset"] == "nuscenes"
+        assert store.frames.get(1)["pose"] is not None
+    (tables / "ego_pose.json").write_text("{not json")
+    from sfl_core.errors import ScanFormatError
+    with pytest.raises(ScanFormatError, match="ego_pose.json"):
+        load_sequence(sweeps, format="nuscenes")

@@ -7,6 +7,8 @@ the velodyne (lidar) frame into the world frame, ``p_world = T_world_velo @ p_ve
 KITTI odometry stores ``T_world_cam0`` (camera-0 frame, y down, z forward) per frame; the lidar
 pose is ``T_world_velo = T_world_cam0 @ Tr`` with ``Tr = T_cam0_velo`` from ``calib.txt``.
 Argoverse 2 stores ``city_SE3_egovehicle`` per timestamp; its ego frame is z up, x forward.
+nuScenes stores per sample_data record an ego pose (``ego_pose.json``, world from ego) and the
+sensor's calibration (``calibrated_sensor.json``, ego from sensor); the lidar pose is their product.
 """
 
 from __future__ import annotations
@@ -206,3 +208,69 @@ def read_av2_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     T[:, :3, :3] = Rotation.from_quat(quat[order]).as_matrix()
     T[:, :3, 3] = trans[order]
     return ts[order], T
+
+
+def find_nuscenes_tables(folder: str | Path, levels: int = 3) -> Path | None:
+    """The nuScenes table folder (``v1.0-*`` holding ``sample_data.json``, ``ego_pose.json`` and
+    ``calibrated_sensor.json``) in ``folder`` or up to ``levels`` folders above it, or None."""
+    here = Path(folder).resolve()
+    for _ in range(levels + 1):
+        for cand in sorted(here.glob("v1.0-*")):
+            if all((cand / f).is_file() for f in ("sample_data.json", "ego_pose.json", "calibrated_sensor.json")):
+                return cand
+        if here.parent == here:
+            break
+        here = here.parent
+    return None
+
+
+def _quat_translation(record: dict, path: Path) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    try:
+        w, x, y, z = (float(v) for v in record["rotation"])
+        t = np.asarray(record["translation"], dtype=np.float64).reshape(3)
+    except (KeyError, TypeError, ValueError):
+        raise ScanFormatError(path, f"record {record.get('token', '?')} lacks a rotation (w, x, y, z) or a translation") from None
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+def read_nuscenes_lidar_poses(tables: str | Path) -> dict[str, np.ndarray]:
+    """``{file name: T_world_lidar (4,4) float64}`` of every lidar sample_data record of a nuScenes
+    table folder (``v1.0-mini``, ...): ``T_world_ego`` of its ego pose times ``T_ego_lidar`` of its
+    calibrated sensor (quaternions scalar-first, metres). Keyed by the file's base name
+    (``n008-...__LIDAR_TOP__1533151603547590.pcd.bin``). Raises :class:`ScanFormatError` naming
+    the table that is not valid JSON or lacks a field."""
+    import json
+
+    root = Path(tables)
+
+    def table(name: str) -> list[dict]:
+        path = root / name
+        try:
+            rows = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise ScanFormatError(path, f"is not a readable nuScenes table: {exc}") from None
+        if not isinstance(rows, list):
+            raise ScanFormatError(path, "a nuScenes table is a JSON list of records")
+        return rows
+
+    try:
+        ego = {r["token"]: r for r in table("ego_pose.json")}
+        calib = {r["token"]: r for r in table("calibrated_sensor.json")}
+        out: dict[str, np.ndarray] = {}
+        for r in table("sample_data.json"):
+            name = str(r.get("filename", ""))
+            if "LIDAR" not in name.upper() or not name.lower().endswith(".pcd.bin"):
+                continue
+            e, c = ego.get(r["ego_pose_token"]), calib.get(r["calibrated_sensor_token"])
+            if e is None or c is None:
+                continue
+            out[Path(name).name] = _quat_translation(e, root / "ego_pose.json") @ _quat_translation(
+                c, root / "calibrated_sensor.json")
+    except (KeyError, TypeError) as exc:
+        raise ScanFormatError(root / "sample_data.json", f"a record lacks the field {exc}") from None
+    return out

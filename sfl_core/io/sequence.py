@@ -10,7 +10,8 @@ Layouts understood (``format=``):
                 ``times.txt`` and ``poses.txt`` (or the official ``../../poses/<seq>.txt``)
 ``argoverse2``  Argoverse 2 log: ``sensors/lidar/<timestamp_ns>.feather``; optional
                 ``city_SE3_egovehicle.feather``
-``nuscenes``    a folder of ``<scene>__LIDAR_TOP__<timestamp_us>.pcd.bin`` sweeps
+``nuscenes``    a folder of ``<scene>__LIDAR_TOP__<timestamp_us>.pcd.bin`` sweeps; poses from the
+                ``v1.0-*`` tables (ego_pose, calibrated_sensor) in it or up to 3 folders above
 ``folder``      any folder of scans of one file type, natural-sorted by name
 ``frames-npz``  one ``.npz`` holding frames ``xyz_0, xyz_1, ...`` (+ ``intensity_k`` or
                 ``reflectivity_k``, ``ring_k``, ``frame_id``, ``frame_stamp_s``/``timestamps_ns``,
@@ -34,7 +35,15 @@ import numpy as np
 
 from ..errors import ScanFormatError, SequenceError
 from ..types import Scan, ScanPair
-from .poses import kitti_velo_poses, read_av2_poses, read_kitti_calib, read_kitti_poses, relative_transform
+from .poses import (
+    find_nuscenes_tables,
+    kitti_velo_poses,
+    read_av2_poses,
+    read_kitti_calib,
+    read_kitti_poses,
+    read_nuscenes_lidar_poses,
+    relative_transform,
+)
 from .scan import SCAN_EXTENSIONS, ScanFormat, load_scan, scan_from_arrays
 
 SequenceFormat = Literal["auto", "kitti", "argoverse2", "nuscenes", "folder", "frames-npz"]
@@ -504,8 +513,17 @@ def _nuscenes_sequence(root: Path) -> FrameSequence:
     us = np.array([int(_NUSCENES_NAME.search(f.name).group(1)) for f in files], dtype=np.int64)
     order = np.argsort(us, kind="stable")
     frames = [FrameRef(index=None, path=str(files[k]), timestamp=int(us[k]) * 1e-6) for k in order]
-    return FrameSequence(frames, format="nuscenes", root=root, scan_format="nuscenes",
-                         notes=("nuScenes poses are not read (they live in the ego_pose JSON table)",))
+    tables = find_nuscenes_tables(root)
+    if tables is None:
+        notes = ("no nuScenes tables (v1.0-*/ego_pose.json, sample_data.json, calibrated_sensor.json) in this "
+                 "folder or the three above it, so frames have no poses",)
+    else:
+        poses = read_nuscenes_lidar_poses(tables)
+        frames = [dataclasses.replace(f, pose=poses.get(Path(f.path).name)) for f in frames]
+        found = sum(f.pose is not None for f in frames)
+        notes = (f"poses of {found} of {len(frames)} sweeps from the nuScenes tables in {tables} "
+                 "(ego pose x lidar calibration)",)
+    return FrameSequence(frames, format="nuscenes", root=root, scan_format="nuscenes", notes=notes)
 
 
 def _folder_sequence(root: Path) -> FrameSequence:
