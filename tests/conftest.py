@@ -36,4 +36,6 @@ def small_disk(tmp_path):
 
     yield make
     for where in mounted:
-        subprocess.run(["umount", str(where)], capture_output=True)
+        if subprocess.run(["umount", str(where)], capture_output=True).returncode:
+            # Still busy (a file the test left open): detach it now, freed when it is closed.
+            subprocess.run(["umount", "-l", str(where)], capture_output=True)
