@@ -85,7 +85,8 @@ class WebState:
             self.viewer = Viewer(host=s.host, port=s.viser_port, max_points=s.max_cloud_points,
                                  flow_vectors=s.flow_vectors, preview_points=s.preview_points,
                                  live_rate_hz=s.live_rate_hz, secret=self.token)
-            threading.Thread(target=_warm_imports, name="sfl-warm-imports", daemon=True).start()
+            self._warming = threading.Thread(target=_warm_imports, name="sfl-warm-imports", daemon=True)
+            self._warming.start()
             self.viewer.loader = self.load_pair_scene
             self.viewer.on_reoptimise = self.jobs.reoptimise_from_viewer
             self.viewer.start()
@@ -93,6 +94,11 @@ class WebState:
     def stop(self) -> None:
         """Cancel this server's running jobs, wait briefly for them, and stop the viewer."""
         self.jobs.shutdown(timeout=10.0)
+        warming = getattr(self, "_warming", None)
+        if warming is not None:
+            # An interpreter that exits while a thread is inside an extension's import (open3d)
+            # can abort; a server stopped at once after starting waits for the imports instead.
+            warming.join(timeout=60.0)
         if self.viewer is not None:
             self.viewer.stop()
             self.viewer = None
