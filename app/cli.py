@@ -616,6 +616,9 @@ def version() -> None:
         typer.echo("unknown (not installed)")
 
 
+__import__("app.cli_train", fromlist=["register"]).register(app)  # sfl train, predict, evaluate
+
+
 def main() -> None:
     """Console-script entry point. A bad option or argument ends in click's one-line usage error;
     under ``--json`` the JSON error object is printed on stdout too."""

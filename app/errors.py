@@ -28,6 +28,14 @@ class NotFoundError(StoreError, LookupError):
         super().__init__(f"no {self.what} {key}{suffix}")
 
 
+class ResultNotFound(NotFoundError):
+    """A training run, an evaluation or one of their files is not in the project (the message says which)."""
+
+    def __init__(self, message: str) -> None:
+        self.key = message
+        StoreError.__init__(self, message)
+
+
 class ProjectNotFound(NotFoundError):
     """No project (no ``project.db``) at the given path or name."""
 
