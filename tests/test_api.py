@@ -67,7 +67,7 @@ def test_every_api_route_has_a_docstring_and_is_in_the_openapi_schema(client):
 
     routes = [r for router in ROUTERS for r in router.routes] + list(client.app.routes)
     api_routes = [r for r in routes if getattr(r, "path", "").startswith("/api")]
-    assert len(api_routes) == 38
+    assert len(api_routes) == 44  # 38 + runs, plot, metrics, evaluations, one evaluation, a view's network
     for route in api_routes:
         assert route.endpoint.__doc__, f"{route.path} has no docstring"
         for method in route.methods - {"HEAD"}:

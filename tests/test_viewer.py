@@ -251,7 +251,7 @@ def test_display_controls_change_the_nodes(viewer, scene):
     with ViewerTab(viewer, view.path) as t:
         # A readable default: the target, the warped source, the moving boxes and their flow.
         assert view.display["layers"] == {"source": False, "target": True, "warped": True, "boxes": True,
-                                          "flow": True, "preview": False}
+                                          "flow": True, "preview": False, "network": True}
         assert _node(t, "/pair/source").visible is False and _node(t, "/pair/preview").visible is False
         view.set_display(point_size=0.25, layers={"flow": False, "target": False, "source": True})
         assert _node(t, "/pair/source").point_size == pytest.approx(0.25)

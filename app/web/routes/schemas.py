@@ -273,11 +273,19 @@ class FocusBox(BaseModel):
     box: int = Field(..., ge=0, le=100_000, description="index into the fit's boxes (the box list's `box`)")
 
 
+class NetworkShow(BaseModel):
+    """Which evaluation's network flow a view shows beside the labels."""
+
+    model_config = ConfigDict(extra="forbid")
+    evaluation: str | None = Field(..., min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$",
+                                   description="an evaluation of the pair's project (sfl evaluate --save); null hides it")
+
+
 class DisplayUpdate(BaseModel):
     """Display settings of the 3D view (any subset)."""
 
     model_config = ConfigDict(extra="forbid")
     point_size: float | None = Field(None, ge=0.01, le=0.5, description="metres")
-    colour_mode: Literal["layer", "EPE", "dynamic", "motion", "residual"] | None = None
-    layers: dict[Literal["source", "target", "warped", "boxes", "flow", "preview"], bool] | None = None
+    colour_mode: Literal["layer", "EPE", "dynamic", "motion", "residual", "disagreement"] | None = None
+    layers: dict[Literal["source", "target", "warped", "boxes", "flow", "preview", "network"], bool] | None = None
     static_boxes: bool | None = Field(None, description="also draw the boxes below the threshold J")

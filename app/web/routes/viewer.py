@@ -9,7 +9,7 @@ from fastapi import APIRouter, Path
 
 from .deps import StateDep, UserDep, who
 from .errors import ERROR_RESPONSES
-from .schemas import DisplayUpdate, DraftOps, DraftSave, FocusBox, SelectBox
+from .schemas import DisplayUpdate, DraftOps, DraftSave, FocusBox, NetworkShow, SelectBox
 
 router = APIRouter(prefix="/api/viewer", tags=["viewer"], responses=ERROR_RESPONSES)
 
@@ -35,10 +35,28 @@ def read_view(state: StateDep, view: ViewToken) -> dict:
 
 @router.put("/views/{view}/display")
 def update_display(state: StateDep, view: ViewToken, body: DisplayUpdate) -> dict:
-    """Change one view's point size, source colouring (layer / EPE / dynamic / motion / residual),
+    """Change one view's point size, source colouring (layer / EPE / dynamic / motion / residual / disagreement),
     layer visibility or whether static boxes are drawn; its tabs follow, other views do not."""
     return state.need_viewer().view(view).set_display(point_size=body.point_size, colour_mode=body.colour_mode,
                                                       layers=body.layers, static_boxes=body.static_boxes)
+
+
+@router.put("/views/{view}/network")
+def show_network(state: StateDep, view: ViewToken, body: NetworkShow) -> dict:
+    """Show a trained network's flow for the view's pair beside the labels (the ``network`` layer
+    and the ``disagreement`` colouring), from one of its project's evaluations; ``null`` hides it.
+    Returns the view's display. 404 when the evaluation does not exist or did not cover the pair."""
+    from app.evaluations import evaluation_flow, read_evaluation
+
+    v = state.need_viewer().view(view)
+    if body.evaluation is None:
+        return v.set_network(None)
+    with state.open_store(v.project) as store:
+        root = store.root
+    n_rows = None if v.scene is None else len(v.scene.pc1)
+    flow = evaluation_flow(root, body.evaluation, v.pair_id, n_rows=n_rows)
+    row = next(p for p in read_evaluation(root, body.evaluation)["pairs"] if p["pair_id"] == v.pair_id)
+    return v.set_network(body.evaluation, flow, row)
 
 
 @router.post("/views/{view}/focus")

@@ -88,6 +88,43 @@ async function loadExports() {
     `export #${x.id}: ${x.n_samples} samples of ${x.n_pairs} pairs (${x.format}) in ${x.path}`)));
 }
 
+async function loadTraining() {
+  const [{ runs }, { evaluations }] = await Promise.all([api("GET", `${base}/runs`), api("GET", `${base}/evaluations`)]);
+  const runBody = document.getElementById("runs");
+  runBody.replaceChildren(...runs.map((r) => el("tr", { "data-run": r.name },
+    el("td", {}, r.name), el("td", {}, r.status || "–"), el("td", { class: "num" }, `${r.epochs_done ?? "–"} / ${r.epochs ?? "–"}`),
+    el("td", { class: "num" }, r.best_epoch ?? "–"), el("td", { class: "num" }, fmt(r.best_val && r.best_val.epe3d, 4)),
+    el("td", { class: "num" }, fmt(r.best_val && r.best_val.mdyn)), el("td", { class: "num" }, fmt(r.train_loss, 4)),
+    el("td", { class: "num" }, fmt(r.samples_per_s, 1)), el("td", { class: "num" }, r.n_parameters ?? "–"),
+    el("td", {}, r.has_plot ? el("a", { href: `${base}/runs/${encodeURIComponent(r.name)}/plot.png`, target: "_blank" },
+      el("img", { src: `${base}/runs/${encodeURIComponent(r.name)}/plot.png`, alt: `plot of ${r.name}`, class: "run-plot" })) : "–"))));
+  if (!runs.length) runBody.append(el("tr", {}, el("td", { colspan: "10", class: "muted" }, "No training run in this project's runs/ folder.")));
+  const evBody = document.getElementById("evaluations");
+  evBody.replaceChildren(...evaluations.map((x) => el("tr", { class: "evaluation-row", "data-evaluation": x.name, onclick: () => showEvaluation(x.name) },
+    el("td", {}, el("a", { href: "#", onclick: (e) => e.preventDefault() }, x.name)), el("td", {}, `${x.run_name} (${x.checkpoint})`),
+    el("td", { class: "num" }, x.pairs), el("td", { class: "num" }, fmt(x.summary && x.summary.epe3d, 4)),
+    el("td", { class: "num" }, fmt(x.summary && x.summary.mdyn)),
+    el("td", { class: "num" }, fmt(x.label_summary && x.label_summary.mean_epe, 4)),
+    el("td", { class: "muted" }, (x.created_at || "").replace("T", " ").slice(0, 19)))));
+  if (!evaluations.length) evBody.append(el("tr", {}, el("td", { colspan: "7", class: "muted" }, "No evaluation yet.")));
+}
+
+// One evaluation's pairs, each a link to the review page with the network's flow in the 3D view.
+async function showEvaluation(name) {
+  const report = await api("GET", `${base}/evaluations/${encodeURIComponent(name)}`);
+  const box = document.getElementById("evaluation-pairs");
+  const kindName = { gt: "EPE3D", "ego-only": "ego EPE", pseudo: "pseudo EPE" };
+  box.replaceChildren(el("h3", {}, `${name}: ${report.pairs.length} pairs (run ${report.run_name}, ${report.checkpoint})`),
+    el("table", {}, el("thead", {}, el("tr", {}, el("th", {}, "pair"), el("th", {}, "network vs the pair's flow"),
+      el("th", { class: "num" }, "mDyn"), el("th", { class: "num" }, "vs labels (m)"), el("th", { class: "num" }, "s"))),
+    el("tbody", {}, ...report.pairs.map((p) => el("tr", { "data-pair": p.pair_id },
+      el("td", {}, el("a", { href: `/projects/${encodeURIComponent(project)}/pairs/${p.pair_id}?evaluation=${encodeURIComponent(name)}` },
+        `${p.pair_id} ${p.name}`)),
+      el("td", {}, p.metrics ? `${kindName[p.flow_kind] || "EPE"} ${fmt(p.metrics.epe3d, 4)} m` : "no flow"),
+      el("td", { class: "num" }, fmt(p.metrics && p.metrics.mdyn)),
+      el("td", { class: "num" }, fmt(p.labels && p.labels.epe, 4)), el("td", { class: "num" }, fmt(p.seconds, 2)))))));
+}
+
 function syncFilters() {
   document.getElementById("f-status").value = view.status;
   document.getElementById("f-gt").value = view.gt;
@@ -174,7 +211,7 @@ function setup() {
   setup();
   try {
     await loadSummary();
-    await Promise.all([loadPairs(), loadExports()]);
+    await Promise.all([loadPairs(), loadExports(), loadTraining()]);
     document.body.dataset.ready = "1";
   } catch (e) { showError(e.message); }
 })();

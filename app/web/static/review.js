@@ -249,6 +249,33 @@ function onKey(e) {
   if (action) { e.preventDefault(); action(); }
 }
 
+// The evaluations of trained networks that cover this pair; choosing one shows its flow in the view.
+async function loadEvaluations(wanted) {
+  const select = document.getElementById("network-evaluation");
+  let list = [];
+  try { list = (await api("GET", `${base}/evaluations`)).evaluations; } catch (e) { return; }
+  select.replaceChildren(el("option", { value: "" }, "none"), ...list.map((x) => el("option", { value: x.name }, `${x.name} (${x.run_name})`)));
+  select.addEventListener("change", () => showNetwork(select.value || null));
+  if (wanted && list.some((x) => x.name === wanted)) { select.value = wanted; await showNetwork(wanted); }
+}
+
+async function showNetwork(name) {
+  const scores = [];
+  try {
+    const d = await api("PUT", `/api/viewer/views/${view.view}/network`, { evaluation: name });
+    const n = d.network;
+    document.body.dataset.network = n ? n.evaluation : "";
+    if (n) {
+      const kindName = { gt: "EPE3D", "ego-only": "ego EPE", pseudo: "pseudo EPE" };
+      if (n.metrics) scores.push([`network ${kindName[n.metrics.flow_kind] || "EPE"}`, `${fmt(n.metrics.epe3d, 4)} m`]);
+      if (n.metrics && n.metrics.mdyn !== undefined && n.metrics.mdyn !== null) scores.push(["network mDyn (AV2)", fmt(n.metrics.mdyn)]);
+      if (n.labels) scores.push(["network vs labels", `${fmt(n.labels.epe, 4)} m mean distance over ${n.labels.n} rows`]);
+    }
+    showError("");
+  } catch (e) { showError(e.message); }
+  dl("network-scores", scores);
+}
+
 (async () => {
   document.getElementById("back").href = `/projects/${encodeURIComponent(project)}`;
   document.getElementById("back").textContent = project;
@@ -284,6 +311,7 @@ function onKey(e) {
       document.getElementById("viewer").src = `${location.protocol}//${host}/?websocket=${encodeURIComponent(ws)}`;
       await pollDraft(true);
       setInterval(() => { if (!document.hidden) pollDraft(); }, 1000);
+      await loadEvaluations(new URLSearchParams(location.search).get("evaluation"));
     } else {
       document.getElementById("viewer").srcdoc = "<p style='font:14px sans-serif;padding:20px'>The 3D viewer is off on this server.</p>";
     }

@@ -28,14 +28,16 @@ SLIDERS: dict[str, dict[str, Any]] = {
 """The preview controls (besides the integer seed): label with unit, range, step, initial value.
 The ranges are the ones :class:`sfl_core.augment.AugmentConfig` accepts."""
 
-LAYERS: tuple[str, ...] = ("source", "target", "warped", "boxes", "flow", "preview")
+LAYERS: tuple[str, ...] = ("source", "target", "warped", "boxes", "flow", "preview", "network")
 DEFAULT_LAYERS: dict[str, bool] = {"source": False, "target": True, "warped": True, "boxes": True, "flow": True,
-                                   "preview": False}
+                                   "preview": False, "network": True}
 """What a reviewer sees first: the target, the source as the fit warps it, the moving boxes and
-their rows' flow; the source and the augmentation preview are a tick away."""
-COLOUR_MODES: tuple[str, ...] = ("layer", "EPE", "dynamic", "motion", "residual")
+their rows' flow; the source and the augmentation preview are a tick away. ``network`` (the
+source warped by a trained network's flow) is drawn only while an evaluation is shown."""
+COLOUR_MODES: tuple[str, ...] = ("layer", "EPE", "dynamic", "motion", "residual", "disagreement")
 """Source colourings: the layer colour, per-point EPE (ground truth), the fit's moving rows, each
-row's motion beyond the ego motion (static grey), and each warped row's distance to the target."""
+row's motion beyond the ego motion (static grey), each warped row's distance to the target, and
+(with an evaluation shown) the distance between the network's flow and the fit's."""
 DEFAULT_POINT_SIZE = 0.08
 """Point size (m) a new view starts with."""
 PREVIEW_DEBOUNCE_S = 0.03

@@ -23,6 +23,7 @@ LAYER_COLOURS: dict[str, tuple[int, int, int]] = {
     "preview_dynamic": (214, 39, 40),
     "moving": (214, 39, 40),
     "unscored": (160, 160, 160),
+    "network": (227, 119, 194),
 }
 """RGB of each layer (and of moving rows in the source's "dynamic" colouring)."""
 
@@ -105,9 +106,10 @@ def flow_segments(pc1: np.ndarray, flow: np.ndarray, moving: np.ndarray | None, 
     return points, np.repeat(cols[:, None, :], 2, axis=1)
 
 
-def legend_html(threshold: float, has_epe: bool, mode: str = "layer") -> str:
-    """The colour legend: layer swatches, the P_M scale with the J mark, the EPE scale, and the
-    scale of the source colouring ``mode`` when it is ``motion`` or ``residual``."""
+def legend_html(threshold: float, has_epe: bool, mode: str = "layer", network: str | None = None) -> str:
+    """The colour legend: layer swatches (with the network's when evaluation ``network`` is shown),
+    the P_M scale with the J mark, the EPE scale, and the scale of the source colouring ``mode``
+    when it is ``motion``, ``residual`` or ``disagreement``."""
 
     def gradient(stops: np.ndarray, top: float) -> str:
         parts = [f"rgb({int(r)},{int(g)},{int(b)}) {100 * v / top:.0f}%" for v, r, g, b in stops]
@@ -123,7 +125,8 @@ def legend_html(threshold: float, has_epe: bool, mode: str = "layer") -> str:
     out = [
         '<div style="font-size:12px;line-height:1.5">',
         swatch("source", "source") + swatch("target", "target") + swatch("warped", "warped") + "<br>"
-        + swatch("preview", "preview") + swatch("preview_dynamic", "moving rows"),
+        + swatch("preview", "preview") + swatch("preview_dynamic", "moving rows")
+        + (swatch("network", f"network ({network})") if network else ""),
         f'<div style="margin-top:4px">boxes: P<sub>M</sub> 0 &rarr; 1, dynamic when P<sub>M</sub> &ge; J = {j:.2f} '
         "(full wireframe; static = corner brackets)</div>",
         f'<div style="position:relative;{bar};background:{gradient(PM_STOPS, 1.0)}">'
@@ -143,6 +146,13 @@ def legend_html(threshold: float, has_epe: bool, mode: str = "layer") -> str:
             f'<div style="{bar};background:{gradient(MOTION_STOPS, 2.0)}"></div>',
             '<div style="display:flex;justify-content:space-between"><span>0.05</span><span>0.5</span>'
             "<span>1</span><span>&ge; 2</span></div>",
+        ]
+    elif mode == "disagreement":
+        out += [
+            "<div>source colours = distance between the network's flow and the labels' (m): where they disagree</div>",
+            f'<div style="{bar};background:{gradient(EPE_STOPS, 0.5)}"></div>',
+            '<div style="display:flex;justify-content:space-between"><span>0</span><span>0.05</span>'
+            "<span>0.25</span><span>&ge; 0.5</span></div>",
         ]
     elif mode == "residual":
         out += [

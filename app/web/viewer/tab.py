@@ -14,6 +14,7 @@ Scene nodes, one per layer, named as paths (all under ``/pair``), in the client'
                    frame-2 positions
 ``/pair/preview``  the augmented label's synthetic target PC*_T (frame 2) for the slider values;
                    rows of dynamic boxes in red, the rest in purple
+``/pair/network``  source moved by a trained network's flow (an evaluation shown beside the labels)
 
 Clouds are sent in float32 (float16 would quantise by 3-6 cm at 32-128 m, the size of the 5 cm
 accuracy threshold) with flat shading, so what is drawn is the layer's colour.
@@ -132,7 +133,7 @@ class Tab:
                     handle.visible = d["layers"][name]
         if "point_size" in changed:
             self._set_quietly(self.point_size, d["point_size"])
-            for layer in ("source", "target", "warped", "preview"):
+            for layer in ("source", "target", "warped", "preview", "network"):
                 handle = self.handles.get(f"/pair/{layer}")
                 if handle is not None:
                     handle.point_size = d["point_size"]
@@ -435,9 +436,34 @@ class Tab:
                 for layer in ("warped", "boxes", "flow", "preview"):
                     self._remove(layer)
                 self.preview_md.content = v.preview_text
+                self._draw_network_layer()
                 return
             self._draw_fit_layers()
             self.draw_preview()
+            self._draw_network_layer()
+
+    def _draw_network_layer(self) -> None:
+        v = self.view
+        s, n = v.scene, v.network
+        if s is None or n is None:
+            self._remove("network")
+        else:
+            rows = self._rows1[np.isfinite(n["flow"][self._rows1]).all(axis=1)]
+            self._cloud("network", s.pc1[rows] + n["flow"][rows], LAYER_COLOURS["network"])
+
+    def draw_network(self, *, colours: bool = False) -> None:
+        """Draw ``/pair/network``: the source warped by the shown evaluation's network flow (or
+        remove it); ``colours``: also refresh the source colours and the legend (a new evaluation)."""
+        v = self.view
+        s = v.scene
+        with self.client.atomic():
+            self._draw_network_layer()
+            if colours:
+                self._set_quietly(self.colour_mode, v.display["colour_mode"])
+                handle = self.handles.get("/pair/source")
+                if handle is not None and s is not None:
+                    handle.colors = v.source_colours(self._rows1)
+                self.legend.content = v.legend()
 
     def _draw_fit_layers(self) -> None:
         """The layers the fit makes: the warped source, the boxes and the flow vectors."""

@@ -59,6 +59,9 @@ class View:
         """Counts changes of the fit on screen (edits, undo, a new fit): pages poll it."""
         self._tracker = None
         self._state_cache: tuple | None = None
+        self.network: dict | None = None
+        """The evaluation shown beside the labels: ``{"evaluation", "flow" (N,3) float32, "row"}``
+        (its report row for this pair), or None."""
 
     # Identity.
 
@@ -102,9 +105,13 @@ class View:
             return sorted(names)
 
     def display_state(self) -> dict:
-        """``{"point_size", "colour_mode", "static_boxes", "layers": {name: visible}}`` (a copy)."""
+        """``{"point_size", "colour_mode", "static_boxes", "layers": {name: visible}, "network"}``
+        (a copy; network: ``{"evaluation", "metrics", "labels"}`` of the evaluation shown, or None)."""
         d = self.display
-        return {**d, "layers": dict(d["layers"])}
+        n = self.network
+        network = None if n is None else {"evaluation": n["evaluation"], "metrics": n["row"].get("metrics"),
+                                          "labels": n["row"].get("labels")}
+        return {**d, "layers": dict(d["layers"]), "network": network}
 
     # Tabs.
 
@@ -139,10 +146,42 @@ class View:
             return self.has_epe()
         if mode in ("motion", "residual", "dynamic"):
             return self.scene is not None and self.scene.fit is not None
+        if mode == "disagreement":
+            return self.scene is not None and self.scene.fit is not None and self.network is not None
         return True
 
     def legend(self) -> str:
-        return legend_html(float(self.sliders["threshold"]), self.has_epe(), self.display["colour_mode"])
+        return legend_html(float(self.sliders["threshold"]), self.has_epe(), self.display["colour_mode"],
+                           network=None if self.network is None else self.network["evaluation"])
+
+    def set_network(self, evaluation: str | None, flow: np.ndarray | None = None, row: dict | None = None) -> dict:
+        """Show evaluation ``evaluation``'s network flow ``flow (N,3)`` (N = the source's rows) beside
+        the labels, with its report ``row`` for this pair; None hides it. Returns :meth:`display_state`.
+        ``ValueError`` when the pair is not on screen or the flow does not fit its source."""
+        with self.lock:
+            if evaluation is None:
+                self.network = None
+                if self.display["colour_mode"] == "disagreement":
+                    self.display["colour_mode"] = "layer"
+            else:
+                s = self.scene
+                if s is None:
+                    raise ValueError(f"view {self.token} shows no pair yet ({self.error or 'not loaded'})")
+                flow = np.asarray(flow, dtype=np.float32)
+                if flow.shape != s.pc1.shape:
+                    raise ValueError(f"the network flow has shape {flow.shape}; the source has {len(s.pc1)} rows")
+                self.network = {"evaluation": evaluation, "flow": flow, "row": dict(row or {})}
+            self._each_tab(lambda tab: tab.draw_network(colours=True))
+            return self.display_state()
+
+    @property
+    def disagreement(self) -> np.ndarray | None:
+        """(N,) float32 distance between the network's flow and the fit's per source row (NaN
+        where either is not finite), or None without both."""
+        s, n = self.scene, self.network
+        if s is None or s.fit is None or n is None:
+            return None
+        return np.linalg.norm(n["flow"] - s.fit.flow, axis=1).astype(np.float32)
 
     def pair_text(self) -> str:
         """The markdown line naming the pair and its fit."""
@@ -173,6 +212,8 @@ class View:
             return colours
         if mode == "residual" and s.fit is not None:
             return colour_scale(s.residual[rows], EPE_STOPS)
+        if mode == "disagreement" and self.disagreement is not None:
+            return colour_scale(self.disagreement[rows], EPE_STOPS)
         colours = np.tile(np.array(LAYER_COLOURS["source"], np.uint8), (len(rows), 1))
         if mode == "dynamic" and s.fit is not None:
             colours[s.fit.dynamic[rows]] = LAYER_COLOURS["moving"]
@@ -204,6 +245,8 @@ class View:
                                             tracker=self.draft.tracker)
             elif self._tracker is not None and self.scene is not None and self.scene.pc1 is not scene.pc1:
                 self._tracker = None
+            if self.network is not None and self.network["flow"].shape != scene.pc1.shape:
+                self.network = None  # the scan changed under the evaluation
             self.scene, self.error = scene, None
             if self.selected is not None and (scene.fit is None or self.selected >= len(scene.fit.boxes)):
                 self.selected = None
@@ -248,6 +291,9 @@ class View:
                 raise ValueError("EPE colours need a pair with ground truth and a fit on screen")
             if strict and colour_mode in ("motion", "residual") and (self.scene is None or self.scene.fit is None):
                 raise ValueError(f"{colour_mode} colours need a labelled pair on screen")
+            if strict and colour_mode == "disagreement" and not self.can_colour("disagreement"):
+                raise ValueError("disagreement colours need a labelled pair on screen and an evaluation shown "
+                                 "(PUT .../network)")
             changed: set[str] = set()
             d = self.display
             if point_size is not None and float(point_size) != d["point_size"]:
