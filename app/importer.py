@@ -201,19 +201,15 @@ def plan_import(src: Path, format: str, report: ImportReport | None = None) -> l
 
 def _classify(path: Path, format: str) -> str | None:
     """The import format ``path`` itself is (for ``format``), or None when it is not one."""
-    from sfl_core.errors import ScanFormatError, SequenceError
-    from sfl_core.io import detect_pair_format, detect_sequence_format
+    from sfl_core.errors import SequenceError
+    from sfl_core.io import detect_sequence_format
 
     if path.is_file():
         low = path.name.lower()
         if format in ("auto", "frames-npz") and low.endswith(".npz") and _is_frames_npz(path):
             return "frames-npz"
-        if format in ("auto", "pairs"):
-            try:
-                detect_pair_format(path)
-                return "pairs"
-            except ScanFormatError:
-                return None
+        if format in ("auto", "pairs") and _pair_format_of(path) is not None:
+            return "pairs"
         return None
     if format == "frames-npz":
         return None
@@ -317,33 +313,30 @@ def _frames_npz_files(path: Path) -> list[Path]:
     return sorted((f for f in files if _is_frames_npz(f)), key=lambda p: _natural_key(p.name))
 
 
-def _pair_folder(path: Path, *, av2_log: bool = False) -> bool:
-    """True when ``path`` is a pair folder (an AV2 log counts only with ``av2_log``: ``auto``
-    imports a log as the sequence it is, with its labelled pair's ground truth)."""
+def _pair_format_of(path: Path) -> str | None:
+    """The pair format of ``path`` (:func:`sfl_core.io.detect_pair_format`), or None when it is none."""
     from sfl_core.errors import ScanFormatError
     from sfl_core.io import detect_pair_format
 
     try:
-        fmt = detect_pair_format(path)
+        return detect_pair_format(path)
     except ScanFormatError:
-        return False
-    return av2_log or fmt != "av2-log"
+        return None
+
+
+def _pair_folder(path: Path, *, av2_log: bool = False) -> bool:
+    """True when ``path`` is a pair folder (an AV2 log counts only with ``av2_log``: ``auto``
+    imports a log as the sequence it is, with its labelled pair's ground truth)."""
+    fmt = _pair_format_of(path)
+    return fmt is not None and (av2_log or fmt != "av2-log")
 
 
 def _pair_files(path: Path) -> bool:
-    """True when ``path`` holds a pair ``.npz`` or a pair folder directly (not an AV2 log)."""
-    from sfl_core.errors import ScanFormatError
-    from sfl_core.io import detect_pair_format
-
+    """True when ``path`` directly holds a pair ``.npz`` (not a multi-frame recording)."""
     for child in path.iterdir():
-        if child.name.startswith("."):
-            continue
-        if child.is_file() and child.name.lower().endswith(".npz") and not _is_frames_npz(child):
-            try:
-                detect_pair_format(child)
-                return True
-            except ScanFormatError:
-                continue
+        if (child.is_file() and not child.name.startswith(".") and child.name.lower().endswith(".npz")
+                and not _is_frames_npz(child) and _pair_format_of(child) is not None):
+            return True
     return False
 
 
@@ -409,13 +402,10 @@ def _duplicate_of(store: Store, f1: "_Frame", f2: "_Frame", existing: dict) -> d
         return None
     if store.frames.find(f1.path, f1.key) is not None and store.frames.find(f2.path, f2.key) is not None:
         return None  # these files are registered already (a re-import, or a file that changed)
-    rows = [store.frames.get(a), store.frames.get(b)]
-    if rows[0]["path"] == f1.path and rows[1]["path"] == f2.path:
-        return None  # the same files: an ordinary re-import
     pair = store.pairs.find(a, b)
     if pair is None:
         return None
-    return {"id": pair["id"], "name": pair["name"], "frame1_path": rows[0]["path"]}
+    return {"id": pair["id"], "name": pair["name"], "frame1_path": store.frames.get(a)["path"]}
 
 
 def _scan_sequence(src: Path, format: str, step: int, limit: int | None, preset: str | None,
@@ -562,9 +552,11 @@ def _scan_pairs(store: Store, src: Path, preset: str | None, limit: int | None,
             break
         path = Path(os.path.abspath(path))
         name = path.name[:-4] if path.name.lower().endswith(".npz") else path.name
-        digest = checksum(path)
         k = len(frames)
-        known = _known_pair(store, path, digest)
+        # An AV2 log's frames are its two sweep files, hashed later; the log folder itself (a whole
+        # drive) is neither fingerprinted nor looked up as a pair file.
+        digest = "" if _pair_format_of(path) == "av2-log" else checksum(path)
+        known = _known_pair(store, path, digest) if digest else None
         if known is not None:
             frames += known[0]
             pairs.append(dataclasses.replace(known[1], frame1=k, frame2=k + 1, name=name,
