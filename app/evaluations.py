@@ -114,7 +114,14 @@ def read_evaluation(root: str | Path, name: str) -> dict:
 
 
 def evaluation_flow(root: str | Path, name: str, pair_id: int, *, n_rows: int | None = None):
-    """``(N,3) float32``: the network flow evaluation ``name`` holds for pair ``pair_id``.
+    """``(N,3) float32``: the network flow evaluation ``name`` holds for pair ``pair_id``
+    (:func:`evaluation_pair` without the report row)."""
+    return evaluation_pair(root, name, pair_id, n_rows=n_rows)[0]
+
+
+def evaluation_pair(root: str | Path, name: str, pair_id: int, *, n_rows: int | None = None):
+    """``(flow (N,3) float32, row)``: the network flow evaluation ``name`` holds for pair
+    ``pair_id`` and the report's row of that pair.
 
     NotFound when the evaluation did not cover the pair; ConflictError when ``n_rows`` (the pair's
     source rows now) differs from the flow's (the scan changed since)."""
@@ -130,7 +137,7 @@ def evaluation_flow(root: str | Path, name: str, pair_id: int, *, n_rows: int | 
     if n_rows is not None and flow.shape != (n_rows, 3):
         raise ConflictError(f"evaluation {name!r} holds {len(flow)} rows for pair {pair_id}, whose source has "
                             f"{n_rows} now; evaluate again")
-    return flow
+    return flow, row
 
 
 def evaluate_run_on_project(store, run: str | Path, *, name: str, ids: list[int] | None = None,

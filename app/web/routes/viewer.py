@@ -46,7 +46,7 @@ def show_network(state: StateDep, view: ViewToken, body: NetworkShow) -> dict:
     """Show a trained network's flow for the view's pair beside the labels (the ``network`` layer
     and the ``disagreement`` colouring), from one of its project's evaluations; ``null`` hides it.
     Returns the view's display. 404 when the evaluation does not exist or did not cover the pair."""
-    from app.evaluations import evaluation_flow, read_evaluation
+    from app.evaluations import evaluation_pair
 
     v = state.need_viewer().view(view)
     if body.evaluation is None:
@@ -54,8 +54,7 @@ def show_network(state: StateDep, view: ViewToken, body: NetworkShow) -> dict:
     with state.open_store(v.project) as store:
         root = store.root
     n_rows = None if v.scene is None else len(v.scene.pc1)
-    flow = evaluation_flow(root, body.evaluation, v.pair_id, n_rows=n_rows)
-    row = next(p for p in read_evaluation(root, body.evaluation)["pairs"] if p["pair_id"] == v.pair_id)
+    flow, row = evaluation_pair(root, body.evaluation, v.pair_id, n_rows=n_rows)
     return v.set_network(body.evaluation, flow, row)
 
 

@@ -212,8 +212,10 @@ class View:
             return colours
         if mode == "residual" and s.fit is not None:
             return colour_scale(s.residual[rows], EPE_STOPS)
-        if mode == "disagreement" and self.disagreement is not None:
-            return colour_scale(self.disagreement[rows], EPE_STOPS)
+        if mode == "disagreement":
+            distance = self.disagreement
+            if distance is not None:
+                return colour_scale(distance[rows], EPE_STOPS)
         colours = np.tile(np.array(LAYER_COLOURS["source"], np.uint8), (len(rows), 1))
         if mode == "dynamic" and s.fit is not None:
             colours[s.fit.dynamic[rows]] = LAYER_COLOURS["moving"]
