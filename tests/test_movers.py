@@ -10,11 +10,14 @@ import pytest
 from sfl_core.labeller.config import MoversConfig, resolve_labeller_config
 from sfl_core.labeller.movers import (
     _batched_shift_icp,
+    _dense_candidates,
     _GroundHeight,
     _object_rows,
     _observed_shift,
     _plausible,
+    _point_shift,
     _refit,
+    _register,
     _slide,
     _Views,
 )
@@ -25,11 +28,11 @@ def _without_movers(cfg):
     return dataclasses.replace(cfg, movers=dataclasses.replace(cfg.movers, enabled=False))
 
 
-def _instance_epe(pair, fit, instance) -> float:
+def _instance_epe(pair, fit, instance, *, min_rows: int = 100) -> float:
     from sfl_core.metrics import evaluation_mask
 
     rows = evaluation_mask(pair.pc1, ground=pair.ground1) & (pair.instances == instance)
-    assert rows.sum() >= 100
+    assert rows.sum() >= min_rows
     return float(np.linalg.norm(fit.flow[rows] - pair.flow[rows], axis=1).mean())
 
 
@@ -48,6 +51,10 @@ def test_a_walking_pedestrian_the_boxes_miss_is_found_and_a_wrong_small_box_is_r
     assert _instance_epe(sim.pair, estimate(sim.pair, _without_movers(cfg)), 9) > 0.1
     fit = estimate(sim.pair, cfg)
     assert _instance_epe(sim.pair, fit, 9) < 0.05 and fit.info["n_movers"] >= 1
+    # Pedestrian 10 of the same scene: 18 rows at 13 m walking 0.18 m, whose dozen normals mix
+    # its sides; registered point to point, it walks (it stood still before that registration).
+    assert sim.object_classes[10] == 16 and sim.moving[10]
+    assert _instance_epe(sim.pair, fit, 10, min_rows=15) < 0.05
     # Urban seed 1, pedestrian 9: the optimiser's own box moves it 2.8 m (matched to another
     # object); registered again at full resolution with a pedestrian's speed limit, it walks.
     sim = simulate_pair("urban", seed=1)
@@ -248,3 +255,84 @@ def test_slide_puts_a_side_on_object_where_its_ends_fit():
     far = np.array([0.0, -0.6, 0.0])
     best, _ = _slide(far, cost(far), cost, _end_rows(src, box, cfg), np.eye(4), centre, box, 2.5, index, normals, cfg)
     assert abs(best[1] - far[1]) <= cfg.slide_reach + 1e-9
+
+
+def _blob(rng, centre, n, size=(0.5, 0.5, 1.7)):
+    """``n`` points inside a box of ``size`` standing at ``centre`` (x, y, ground z)."""
+    lo = np.array([centre[0] - size[0] / 2, centre[1] - size[1] / 2, centre[2]])
+    return lo + rng.uniform(0, 1, (n, 3)) * np.asarray(size)
+
+
+def _ground_grid(extent=30.0, step=0.5, z=0.0):
+    g = np.arange(-extent, extent + 1e-9, step)
+    xx, yy = np.meshgrid(g, g)
+    return np.c_[xx.ravel(), yy.ravel(), np.full(xx.size, z)]
+
+
+def test_dense_candidates_find_a_pedestrian_the_sample_never_saw():
+    rng = np.random.default_rng(8)
+    cfg = MoversConfig()
+    ground = _ground_grid()
+    wall = np.c_[rng.uniform(-10, 10, 3000), np.full(3000, -15.0), rng.uniform(0, 3, 3000)]
+    person = _blob(rng, (4.0, 18.0, 0.0), 20)
+    pts1 = np.vstack([ground, wall, person]).astype(np.float32)
+    is_ground = np.r_[np.ones(len(ground), bool), np.zeros(len(wall) + len(person), bool)]
+    free = ~is_ground
+    gh = _GroundHeight(pts1, is_ground)
+    target_still = np.vstack([wall, person]).astype(np.float32)
+    target_moved = np.vstack([wall, person + [0.15, 0.0, 0.0]]).astype(np.float32)
+    person_rows = np.arange(len(pts1) - len(person), len(pts1))
+    found = _dense_candidates(pts1, free, gh, target_moved, np.eye(4), [], cfg, (0.0, 0.0, 0.0))
+    assert any(np.isin(person_rows, g).mean() > 0.5 for g in found)
+    assert not any(np.isin(g, person_rows).mean() < 0.5 for g in found)  # the still wall is no candidate
+    # Nothing moved: no candidate at all; a piece a sample candidate holds is not offered twice.
+    assert _dense_candidates(pts1, free, gh, target_still, np.eye(4), [], cfg, (0.0, 0.0, 0.0)) == []
+    held = _dense_candidates(pts1, free, gh, target_moved, np.eye(4), [person_rows[:3]], cfg, (0.0, 0.0, 0.0))
+    assert not any(np.isin(person_rows, g).any() for g in held)
+    off = dataclasses.replace(cfg, dense_min_rows=100)
+    assert _dense_candidates(pts1, free, gh, target_moved, np.eye(4), [], off, (0.0, 0.0, 0.0)) == []
+
+
+def test_point_shift_registers_a_few_rows_without_normals():
+    rng = np.random.default_rng(9)
+    src = _blob(rng, (20.0, 3.0, 0.0), 20)
+    step = np.array([0.14, -0.06, 0.0])
+    tgt = src + step + rng.normal(0, 0.005, src.shape)
+    clutter = _blob(rng, (23.0, 3.0, 0.0), 200, size=(1.0, 1.0, 2.0))  # farther than the stages reach
+    shift = _point_shift(src, NNIndex(np.vstack([tgt, clutter])), np.zeros(2))
+    np.testing.assert_allclose(shift, step[:2], atol=0.02)
+
+
+def test_batched_shift_icp_damps_a_direction_the_normals_do_not_see():
+    # A face across x, sampled anew in the target 0.1 m on, whose normals are a little noisy in y:
+    # nothing observes y, and an undamped step there follows the noise.
+    undamped = []
+    for seed in (12, 13, 14):
+        rng = np.random.default_rng(seed)
+        face = _plane_points(rng, (10.0, 0.0, 0.8), (1.0, 0.0, 0.0), size=1.0, n=40)
+        tgt = _plane_points(rng, (10.1, 0.0, 0.8), (1.0, 0.0, 0.0), size=1.0, n=40)
+        normals = np.tile([1.0, 0.0, 0.0], (len(tgt), 1))
+        normals[:, 1] += rng.normal(0, 0.05, len(tgt))
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        group, start, index = np.zeros(len(face), np.int64), np.zeros((1, 2)), NNIndex(tgt)
+        shift = _batched_shift_icp(face, group, start, index, normals)
+        assert abs(shift[0, 0] - 0.1) < 0.01 and abs(shift[0, 1]) < 0.02
+        undamped.append(abs(_batched_shift_icp(face, group, start, index, normals, damping=0.0)[0, 1]))
+    assert max(undamped) > 0.05
+
+
+def test_a_small_objects_motion_is_its_whole_registered_step():
+    rng = np.random.default_rng(11)
+    cfg = MoversConfig()
+    # A person-sized corner: a face across x (150 rows) and a narrow strip across y (12 rows),
+    # too few for the y direction to count as observed, enough to register it.
+    src = np.vstack([_plane_points(rng, (10.0, 0.0, 0.8), (-1.0, 0.0, 0.0), 0.5, 150),
+                     _plane_points(rng, (10.2, -0.25, 0.8), (0.0, -1.0, 0.0), 0.4, 12)])
+    normals = np.vstack([np.tile([-1.0, 0.0, 0.0], (150, 1)), np.tile([0.0, -1.0, 0.0], (12, 1))])
+    step = np.array([0.12, 0.08, 0.0])
+    box = np.array([10.1, -0.1, 0.8, 0.7, 0.7, 1.6, 0.0])
+    fit = _register(src, box, np.eye(4), NNIndex(src + step), normals, np.zeros(2), None, cfg,
+                    np.random.default_rng(0))
+    assert fit is not None and fit.passes(cfg)
+    assert abs(fit.observed[1]) < 0.02  # y is not observed ...
+    np.testing.assert_allclose(fit.motion[1:], step[:2], atol=0.02)  # ... yet the motion keeps it

@@ -350,6 +350,17 @@ class MoversConfig:
     """At most this many candidates (the largest first)."""
     hint_probability: float = 0.5
     """Optimised boxes the keep step dropped are candidates too when their P_M is at least this."""
+    dense: bool = True
+    """Look for candidates among every free row too, not only the sample's (a far pedestrian has
+    one or two sampled rows): one row per ``dense_voxel`` voxel, scored against the whole target
+    (:func:`~sfl_core.labeller.movers._dense_candidates`)."""
+    dense_voxel: float = 0.15
+    """Voxel size (m) of that search."""
+    dense_min_rows: int = 4
+    """A dense candidate needs at least this many voxels."""
+    dense_candidates: int = 40
+    """At most this many dense candidates (those farthest from the target under the ego motion
+    first), after the sample's."""
     min_points: int = 12
     """An object needs at least this many full-resolution rows."""
     max_size: tuple[float, float, float] = (9.0, 3.2, 4.0)
@@ -431,6 +442,12 @@ class MoversConfig:
     """... needs a gain of only this (m: a pedestrian's 0.1 m step lowers the mean distance of
     rows that mostly slide along their own surface by little; one crossing 7 m ahead at 0.11 m
     per scan gains 0.009) ..."""
+    few_rows: int = 80
+    """A small object (see ``small_length``) of fewer full-resolution rows than this (a far
+    pedestrian) is scored and registered point to point: a dozen rows give no reliable normals."""
+    few_max_motion: float = 0.3
+    """Such an object moves at most this far (m per scan: a running pedestrian); a longer step
+    found for a dozen rows matches them to another object."""
     small_max_motion: float = 0.8
     """... moves at most this far (m per scan; 8 m/s allows a cyclist whose box holds only its
     rider): a longer motion found for one matches it to another object of the target."""

@@ -111,6 +111,8 @@ def find_movers(
         return _none(n_refits)
     ground = _GroundHeight(points1, ground1)
     groups, hint_of = _candidates(points1, free, ground, sample_rows, ego_T, index, tgt_normals, hints, config)
+    if config.dense:
+        groups = groups + _dense_candidates(points1, free, ground, points2, ego_T, groups, config, sensor)
     if not groups and not n_refits:
         return _none()
     movable = np.flatnonzero(free)
@@ -133,7 +135,7 @@ def find_movers(
             new_motion[r] = m
     if not groups:
         return Movers(np.zeros((0, 7)), np.zeros((0, 3)), (), np.zeros(0), tuple(actions), new_motion)
-    shifts, passed = _screen(points1, cores, rects, hint_of, ego_T, target, normals, config, rng)
+    shifts, passed, only_small = _screen(points1, cores, rects, hint_of, ego_T, target, normals, config, rng)
     claimed = np.zeros(len(points1), bool)
     boxes, motions, taken_rows, gains = [], [], [], []
     for g in np.flatnonzero(passed):
@@ -144,6 +146,8 @@ def find_movers(
         box = fit_rectangle(points1[rows], pad=0.1)
         if not _plausible(points1[rows], box, config):
             continue
+        if only_small[g] and max(box[3], box[4]) >= config.small_length > max(rects[g][3], rects[g][4]) - 0.6:
+            continue  # let through as a few-row small object, it grew into a part of something larger
         fitted = _verify(points1[rows], box, ego_T, target, normals, shifts[g], hint_of.get(g), config, rng, ends)
         if fitted is None:
             continue
@@ -274,10 +278,65 @@ def _candidates(points1, free, ground, sample_rows, ego_T, index, tgt_normals, h
     return [groups[g] for g in order], {i: hint_of[g] for i, g in enumerate(order) if g in hint_of}
 
 
+def _voxel_rows(points: np.ndarray, rows: np.ndarray, cell: float) -> np.ndarray:
+    """One row of ``rows`` per ``cell``-sized voxel of ``points`` (the first in row order), sorted."""
+    if len(rows) == 0:
+        return rows
+    key = np.floor(points[rows] / cell).astype(np.int64)
+    key -= key.min(axis=0)
+    span = key.max(axis=0) + 1
+    _, first = np.unique((key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2], return_index=True)
+    return np.sort(rows[first])
+
+
+def _dense_candidates(points1, free, ground, points2, ego_T, groups, config, sensor) -> list[np.ndarray]:
+    """Candidates the sample cannot show: the connected pieces of every free row (one per
+    ``dense_voxel`` voxel) that no sample candidate already covers, scored against the whole
+    target scan (one row per half-size voxel, with its normals) as
+    :func:`_candidates` scores the sample, and holding at least ``dense_min_rows`` voxels.
+
+    A pedestrian at 20 m has a dozen rows and one or two of them sampled, a far car twenty;
+    here every one of their voxels counts. Returns at most ``dense_candidates`` row arrays
+    (rows of ``points1``), the farthest from the target first."""
+    rows = _voxel_rows(points1, np.flatnonzero(free), config.dense_voxel)
+    if len(rows) == 0 or len(points2) < 10:
+        return []
+    height = ground(rows)
+    rows = rows[(height >= config.min_height) & (height < config.max_size[2])]
+    if len(rows) < config.dense_min_rows:
+        return []
+    if groups:
+        # Pieces a sample candidate already holds are not looked at twice.
+        rects = np.asarray([fit_rectangle(points1[g], pad=0.3) for g in groups])
+        rows = rows[points_in_boxes(points1[rows], rects) < 0]
+        if len(rows) < config.dense_min_rows:
+            return []
+    warped = apply_transform(ego_T, points1[rows], dtype=np.float64)
+    target = points2[_voxel_rows(points2, np.arange(len(points2)), config.dense_voxel / 2)].astype(np.float64)
+    normals = estimate_normals(target.astype(np.float32), knn=12, sensor_origin=sensor).astype(np.float64)
+    d = plane_residual(warped, NNIndex(target), normals, mix=0.01, tau=config.tau, slack=config.detect_slack)
+    labels = segments(points1[rows], eps=config.segment_eps, min_points=1)
+    out, score = [], []
+    diag = np.hypot(*config.max_size[:2])
+    order = np.argsort(labels, kind="stable")
+    cuts = np.flatnonzero(np.diff(labels[order])) + 1
+    for members in np.split(order, cuts):
+        median = float(np.median(d[members]))
+        if len(members) < config.dense_min_rows or median < config.residual:
+            continue
+        ext = np.ptp(points1[rows[members]], axis=0)
+        if np.hypot(ext[0], ext[1]) > diag:
+            continue
+        out.append(rows[members])
+        score.append(median)
+    return [out[i] for i in np.argsort(-np.asarray(score), kind="stable")[: config.dense_candidates]]
+
+
 def _screen(points1, objects, rects, hint_of, ego_T, index, normals, config, rng, per_object: int = 60):
-    """``(shifts (G,2), passed (G,) bool)``: every candidate object's best x-y shift (by one batched
-    translation ICP of at most ``per_object`` of its rows from no motion, and one from the hints)
-    and whether it passes the gain test."""
+    """``(shifts (G,2), passed (G,) bool, only_small (G,) bool)``: every candidate object's best
+    x-y shift (by one batched translation ICP of at most ``per_object`` of its rows from no
+    motion, and one from the hints), whether it passes the gain test, and whether it passed only
+    as a small object of a few rows, whose step the verification's grid looks for."""
     G = len(objects)
     picked = [o if len(o) <= per_object else np.sort(rng.choice(o, per_object, replace=False)) for o in objects]
     group = np.concatenate([np.full(len(o), i) for i, o in enumerate(picked)])
@@ -306,10 +365,17 @@ def _screen(points1, objects, rects, hint_of, ego_T, index, normals, config, rng
     gain = np.array([_min_gain(r, config, pad=0.3) for r in rects])
     passed = (sizes >= config.min_points) & (base - best_cost >= gain) \
         & (best_cost <= config.max_ratio * base) & (np.linalg.norm(best, axis=1) >= config.min_motion)
-    return best, passed
+    # An object of a few rows has too few normals for one ICP from no motion to find its step (a
+    # far pedestrian's 18 rows): it goes to the verification's grid when the ego motion leaves
+    # it far enough from the target.
+    few = np.array([len(o) for o in objects]) <= per_object
+    small = gain == config.small_min_gain
+    only_small = ~passed & few & (sizes >= config.min_points) & (base >= gain)
+    return best, passed | only_small, only_small
 
 
-def _batched_shift_icp(pts, group, start, index, normals, distances=(0.5, 0.2), iterations: int = 6):
+def _batched_shift_icp(pts, group, start, index, normals, distances=(0.5, 0.2), iterations: int = 6,
+                       damping: float = 0.1):
     """One x-y shift per group of ``pts (P,3)``: robust point-to-plane ICP of all groups at once
     (one KD query per step), from ``start (G,2)``."""
     G = len(start)
@@ -326,9 +392,12 @@ def _batched_shift_icp(pts, group, start, index, normals, distances=(0.5, 0.2), 
             r = ((y[ok] - tgt[idx[ok]]) * n).sum(1)
             w = tukey_weights(r, dist / 2.0)
             nx, ny = n[:, 0], n[:, 1]
-            hxx = np.bincount(g, w * nx * nx, G) + 1e-6
+            # Damped (Levenberg-Marquardt): a direction the group's normals barely observe (a
+            # pedestrian's few rows, one face) takes a small step instead of a 0.5 m jump.
+            damp = damping * np.bincount(g, w, G) + 1e-6
+            hxx = np.bincount(g, w * nx * nx, G) + damp
             hxy = np.bincount(g, w * nx * ny, G)
-            hyy = np.bincount(g, w * ny * ny, G) + 1e-6
+            hyy = np.bincount(g, w * ny * ny, G) + damp
             gx, gy = np.bincount(g, w * nx * r, G), np.bincount(g, w * ny * r, G)
             det = hxx * hyy - hxy * hxy
             step = -np.column_stack([hyy * gx - hxy * gy, hxx * gy - hxy * gx]) / det[:, None]
@@ -364,9 +433,14 @@ class _Fit:
                 and self.best_cost <= config.max_ratio * self.base
                 and float(np.hypot(*self.observed)) >= config.min_motion)
 
+    whole: bool = False
+    """Give the whole registered shift as the motion, not only its observed part (a small object:
+    the verdict still asks its observed part to move; see :func:`_register`)."""
+
     @property
     def motion(self) -> np.ndarray:
-        return np.array([self.best[0], self.observed[0], self.observed[1]])
+        shift = self.best[1:] if self.whole else self.observed
+        return np.array([self.best[0], shift[0], shift[1]])
 
 
 def _verify(pts, box, ego_T, index, normals, shift, hint, config, rng, ends=None):
@@ -387,23 +461,28 @@ def _register(pts, box, ego_T, index, normals, shift, hint, config, rng, ends=No
         pts = pts[rng.choice(len(pts), config.sample_points, replace=False)]
     warped = apply_transform(ego_T, pts, dtype=np.float64)  # (P, 3) target frame
     centre = apply_transform(ego_T, box[None, :3], dtype=np.float64)[0]
+    # A small object of a few rows (a far pedestrian) has no faces to slide along, and normals
+    # from a dozen neighbours mix its sides: it is scored point to point (no tangential slack)
+    # and registered by a robust point-to-point shift.
+    few = len(full) < config.few_rows and max(box[3], box[4]) < config.small_length
+    slack = 0.0 if few else config.slack
 
     def cost(m):
         d = plane_residual(apply_planar_motion(warped, centre, m), index, normals, mix=0.01, tau=config.tau,
-                           slack=config.slack)
+                           slack=slack)
         return float(d.mean())
 
     def grid_cost(shifts, rows):
         """Mean distance of ``warped[rows]`` moved by each x-y shift of ``shifts (S,2)``, ``(S,)``."""
         moved = warped[rows][None, :, :] + np.concatenate([shifts, np.zeros((len(shifts), 1))], 1)[:, None, :]
-        d = plane_residual(moved.reshape(-1, 3), index, normals, mix=0.01, tau=config.tau, slack=config.slack)
+        d = plane_residual(moved.reshape(-1, 3), index, normals, mix=0.01, tau=config.tau, slack=slack)
         return d.reshape(len(shifts), len(rows)).mean(axis=1)
 
     base = cost(np.zeros(3))
     if base < config.min_gain:
         return None
     fit_yaw = box[3] >= config.yaw_length
-    reach = _max_motion(box, config)
+    reach = min(_max_motion(box, config), config.few_max_motion) if few else _max_motion(box, config)
     starts = [np.zeros(3), np.array([0.0, *shift])] + _grid_starts(grid_cost, reach, config, rng, len(warped))
     if hint is not None and np.all(np.isfinite(hint)):
         starts.append(np.array([hint[0] if fit_yaw else 0.0, hint[1], hint[2]]))
@@ -411,21 +490,50 @@ def _register(pts, box, ego_T, index, normals, shift, hint, config, rng, ends=No
     for m0 in starts:
         if np.hypot(m0[1], m0[2]) > reach:
             continue
-        m = planar_icp(warped, index, normals, centre=centre, init=m0, distances=(0.5, 0.25, 0.1),
-                       iterations=10, tol=1e-4, fit_yaw=fit_yaw)
+        if few:
+            m = np.array([0.0, *_point_shift(warped, index, m0[1:])])
+        else:
+            m = planar_icp(warped, index, normals, centre=centre, init=m0, distances=(0.5, 0.25, 0.1),
+                           iterations=10, tol=1e-4, fit_yaw=fit_yaw)
         if abs(m[0]) > config.max_yaw or np.hypot(m[1], m[2]) > reach:
             continue
         c = cost(m)
         if c < best_cost:
             best, best_cost = m, c
-    best, best_cost = _slide(best, best_cost, cost, _end_rows(full, box, config), ego_T, centre, box, reach,
-                             index, normals, config)
-    moved = apply_planar_motion(warped, centre, best)
-    free = None if ends is None else (lambda u: ends.ends_free(pts, moved, u, max_length=config.end_length))
-    observed = _observed_shift(moved, index, normals, best[1:], config, free_ends=free)
+    if few:
+        observed = best[1:].copy()  # a point-to-point fit of a compact object observes every direction
+    else:
+        best, best_cost = _slide(best, best_cost, cost, _end_rows(full, box, config), ego_T, centre, box, reach,
+                                 index, normals, config)
+        moved = apply_planar_motion(warped, centre, best)
+        free = None if ends is None else (lambda u: ends.ends_free(pts, moved, u, max_length=config.end_length))
+        observed = _observed_shift(moved, index, normals, best[1:], config, free_ends=free)
     hidden = 0.0 if ends is None else ends.hidden_share(warped, float(np.hypot(best[1], best[2])))
+    # A small object has no face longer than itself to slide along: once its observed part shows
+    # that it moves, its whole registered step is the motion (projecting a pedestrian's step on
+    # the one direction its few normals observe turns it).
     return _Fit(base=base, best=best, best_cost=best_cost, observed=observed, cost=cost,
-                min_gain=_min_gain(box, config), hidden=hidden)
+                min_gain=_min_gain(box, config), hidden=hidden, whole=max(box[3], box[4]) < config.small_length)
+
+
+def _point_shift(pts: np.ndarray, index: NNIndex, start: np.ndarray, distances=(0.5, 0.25, 0.12),
+                 iterations: int = 8) -> np.ndarray:
+    """Robust point-to-point x-y shift ``(2,)`` of ``pts (P,3)`` onto the target from ``start (2,)``:
+    each step moves by the median offset to the nearest target rows within the stage's distance."""
+    shift = np.asarray(start, dtype=np.float64).copy()
+    tgt = index.target[:, :3]
+    for dist in distances:
+        for _ in range(iterations):
+            y = pts + np.array([shift[0], shift[1], 0.0])
+            _, idx = index.query(y, distance_upper_bound=dist)
+            ok = idx < index.n
+            if ok.sum() < 3:
+                break
+            step = np.median(tgt[idx[ok], :2] - y[ok, :2], axis=0)
+            shift += step
+            if np.abs(step).max() < 1e-4:
+                break
+    return shift
 
 
 def _end_rows(pts: np.ndarray, box: np.ndarray, config: MoversConfig) -> np.ndarray:
