@@ -12,6 +12,7 @@ from sfl_core.labeller.movers import (
     _batched_shift_icp,
     _dense_candidates,
     _GroundHeight,
+    _moving_part,
     _object_rows,
     _observed_shift,
     _plausible,
@@ -336,3 +337,26 @@ def test_a_small_objects_motion_is_its_whole_registered_step():
     assert fit is not None and fit.passes(cfg)
     assert abs(fit.observed[1]) < 0.02  # y is not observed ...
     np.testing.assert_allclose(fit.motion[1:], step[:2], atol=0.02)  # ... yet the motion keeps it
+
+
+def test_moving_part_keeps_the_rows_that_move_and_leaves_what_stands_beside_them():
+    rng = np.random.default_rng(12)
+    cfg = MoversConfig()
+    # A slow car's corner (two faces) creeping 0.14 m in -y, a bush a few decimetres from it.
+    corner = np.vstack([_plane_points(rng, (5.0, 7.3, 0.7), (0.0, -1.0, 0.0), 1.0, 200),
+                        _plane_points(rng, (4.5, 7.8, 0.7), (-1.0, 0.0, 0.0), 1.0, 200)])
+    bush = _blob(rng, (4.1, 6.8, 0.0), 150, size=(0.5, 0.5, 0.7))
+    pts1 = np.vstack([corner, bush])
+    step = np.array([0.0, -0.14, 0.0])
+    target = np.vstack([corner + step, bush])
+    from sfl_core.preprocess.normals import estimate_normals
+
+    normals = estimate_normals(target.astype(np.float32), knn=12).astype(np.float64)
+    rows = np.arange(len(pts1))
+    part = _moving_part(pts1, rows, np.eye(4), NNIndex(target), normals, step[:2], cfg)
+    face = rows < 200  # the face across the motion shows it; the other slides along itself
+    car = rows < len(corner)
+    assert np.isin(rows[face], part).mean() > 0.95 and np.isin(rows[car], part).mean() > 0.6
+    assert np.isin(rows[~car], part).mean() < 0.2
+    # A shift that moves nothing better than the ego motion leaves no part.
+    assert len(_moving_part(pts1, rows, np.eye(4), NNIndex(pts1), normals, np.zeros(2), cfg)) == 0

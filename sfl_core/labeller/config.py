@@ -442,6 +442,18 @@ class MoversConfig:
     """... needs a gain of only this (m: a pedestrian's 0.1 m step lowers the mean distance of
     rows that mostly slide along their own surface by little; one crossing 7 m ahead at 0.11 m
     per scan gains 0.009) ..."""
+    split_gain: float = 0.02
+    """A candidate that fails the screen goes on as its moving part when the rows its shift
+    brings at least this much (m) closer to the target ..."""
+    split_share: float = 0.3
+    """... are at least this share of its screened rows and gain twice the object's minimum
+    gain on average (a slow car's corner by a bush); the part is those rows and every row of
+    the object within ``split_eps`` (m) of them."""
+    split_eps: float = 0.15
+    """(see ``split_share``)"""
+    split_min_motion: float = 0.075
+    """Such a part, chosen for fitting the shift, must move at least this far (m per scan; 1.5
+    times ``min_motion``: a tree's trunk and crown at 28 m fit a 5 cm step by chance)."""
     few_rows: int = 80
     """A small object (see ``small_length``) of fewer full-resolution rows than this (a far
     pedestrian) is scored and registered point to point: a dozen rows give no reliable normals."""

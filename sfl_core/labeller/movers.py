@@ -48,6 +48,10 @@ from .config import MoversConfig
 from .distance import plane_residual
 
 
+FAILED, PASSED, FEW_ROWS, SPLIT = 0, 1, 2, 3
+"""How a candidate leaves the screen (:func:`_screen`)."""
+
+
 @dataclass(frozen=True, eq=False)
 class Movers:
     """What :func:`find_movers` found: J objects.
@@ -135,23 +139,28 @@ def find_movers(
             new_motion[r] = m
     if not groups:
         return Movers(np.zeros((0, 7)), np.zeros((0, 3)), (), np.zeros(0), tuple(actions), new_motion)
-    shifts, passed, only_small = _screen(points1, cores, rects, hint_of, ego_T, target, normals, config, rng)
+    shifts, how = _screen(points1, cores, rects, hint_of, ego_T, target, normals, config, rng)
+    passed = how != FAILED
     claimed = np.zeros(len(points1), bool)
     boxes, motions, taken_rows, gains = [], [], [], []
     for g in np.flatnonzero(passed):
         rows = _object_rows(points1, movable, tree, ground, rects[g], config)
         rows = rows[~claimed[rows]]
+        if how[g] == SPLIT:
+            rows = _moving_part(points1, rows, ego_T, target, normals, shifts[g], config)
         if len(rows) < config.min_points:
             continue
         box = fit_rectangle(points1[rows], pad=0.1)
         if not _plausible(points1[rows], box, config):
             continue
-        if only_small[g] and max(box[3], box[4]) >= config.small_length > max(rects[g][3], rects[g][4]) - 0.6:
+        if how[g] == FEW_ROWS and max(box[3], box[4]) >= config.small_length > max(rects[g][3], rects[g][4]) - 0.6:
             continue  # let through as a few-row small object, it grew into a part of something larger
         fitted = _verify(points1[rows], box, ego_T, target, normals, shifts[g], hint_of.get(g), config, rng, ends)
         if fitted is None:
             continue
         motion, gain = fitted
+        if how[g] == SPLIT and np.hypot(motion[1], motion[2]) < config.split_min_motion:
+            continue  # a part chosen for fitting a shift needs a clearer step than a whole object
         claimed[rows] = True
         boxes.append(box)
         motions.append(motion)
@@ -161,6 +170,27 @@ def find_movers(
         return Movers(np.zeros((0, 7)), np.zeros((0, 3)), (), np.zeros(0), tuple(actions), new_motion)
     return Movers(np.asarray(boxes), np.asarray(motions), tuple(taken_rows), np.asarray(gains), tuple(actions),
                   new_motion)
+
+
+def _moving_part(points1, rows, ego_T, index, normals, shift, config) -> np.ndarray:
+    """The rows of an object (``rows`` of ``points1``) that move with it when it is one piece
+    with something standing, sorted: those the x-y ``shift (2,)`` brings at least ``split_gain``
+    closer to the target than the ego motion leaves them, and every row of the object within
+    ``split_eps`` of one of them (the edges of the sides that slide along themselves). Joining
+    more of a side, through chains of rows the shift does not hurt, let a distant facade's
+    piece through as a mover (measured on the ICP-Flow demo pair): the part stays near its
+    evidence."""
+    from scipy.spatial import cKDTree
+
+    warped = apply_transform(ego_T, points1[rows], dtype=np.float64)
+    d0 = plane_residual(warped, index, normals, mix=0.01, tau=config.tau, slack=config.slack)
+    d1 = plane_residual(warped + np.array([shift[0], shift[1], 0.0]), index, normals, mix=0.01, tau=config.tau,
+                        slack=config.slack)
+    core = d0 - d1 >= config.split_gain
+    if not core.any():
+        return rows[:0]
+    near, _ = cKDTree(points1[rows[core]]).query(points1[rows], distance_upper_bound=config.split_eps)
+    return rows[np.isfinite(near)]
 
 
 def _plausible(pts: np.ndarray, box: np.ndarray, config: MoversConfig) -> bool:
@@ -333,20 +363,23 @@ def _dense_candidates(points1, free, ground, points2, ego_T, groups, config, sen
 
 
 def _screen(points1, objects, rects, hint_of, ego_T, index, normals, config, rng, per_object: int = 60):
-    """``(shifts (G,2), passed (G,) bool, only_small (G,) bool)``: every candidate object's best
-    x-y shift (by one batched translation ICP of at most ``per_object`` of its rows from no
-    motion, and one from the hints), whether it passes the gain test, and whether it passed only
-    as a small object of a few rows, whose step the verification's grid looks for."""
+    """``(shifts (G,2), how (G,) int8)``: every candidate object's best x-y shift (by one batched
+    translation ICP of at most ``per_object`` of its rows from no motion, and one from the
+    hints), and how it goes on: ``FAILED`` (not verified), ``PASSED`` the gain test, ``FEW_ROWS``
+    (an object of a few rows, whose step the verification's grid looks for) or ``SPLIT`` (its
+    rows the shift brings closer go on alone, see :func:`_moving_part`)."""
     G = len(objects)
     picked = [o if len(o) <= per_object else np.sort(rng.choice(o, per_object, replace=False)) for o in objects]
     group = np.concatenate([np.full(len(o), i) for i, o in enumerate(picked)])
     sizes = np.bincount(group, minlength=G)
     warped = apply_transform(ego_T, points1[np.concatenate(picked)], dtype=np.float64)
 
-    def cost(shift):
+    def rows_cost(shift):
         moved = warped + np.column_stack([shift[group], np.zeros(len(group))])
-        d = plane_residual(moved, index, normals, mix=0.01, tau=config.tau, slack=config.slack)
-        return np.bincount(group, weights=d, minlength=G) / np.maximum(sizes, 1)
+        return plane_residual(moved, index, normals, mix=0.01, tau=config.tau, slack=config.slack)
+
+    def cost(shift):
+        return np.bincount(group, weights=rows_cost(shift), minlength=G) / np.maximum(sizes, 1)
 
     base = cost(np.zeros((G, 2)))
     best = _batched_shift_icp(warped, group, np.zeros((G, 2)), index, normals)
@@ -369,9 +402,20 @@ def _screen(points1, objects, rects, hint_of, ego_T, index, normals, config, rng
     # far pedestrian's 18 rows): it goes to the verification's grid when the ego motion leaves
     # it far enough from the target.
     few = np.array([len(o) for o in objects]) <= per_object
-    small = gain == config.small_min_gain
-    only_small = ~passed & few & (sizes >= config.min_points) & (base >= gain)
-    return best, passed | only_small, only_small
+    how = np.where(passed, PASSED, FAILED).astype(np.int8)
+    how[~passed & few & (sizes >= config.min_points) & (base >= gain)] = FEW_ROWS
+    # A slow mover beside something that stands (a car's corner by a bush) is one candidate whose
+    # standing rows hide the moving rows' gain: the rows the shift brings clearly closer make a
+    # part of their own, verified alone.
+    open_ = (how == FAILED) & (sizes >= config.min_points) & (np.linalg.norm(best, axis=1) >= config.min_motion)
+    if open_.any():
+        row_gain = rows_cost(np.zeros((G, 2))) - rows_cost(best)
+        part = row_gain >= config.split_gain
+        n_part = np.bincount(group, weights=part, minlength=G)
+        part_gain = np.bincount(group, weights=np.where(part, row_gain, 0.0), minlength=G) / np.maximum(n_part, 1)
+        how[open_ & (n_part >= config.split_share * sizes) & (n_part >= config.min_points / 2)
+            & (part_gain >= 2 * gain)] = SPLIT
+    return best, how
 
 
 def _batched_shift_icp(pts, group, start, index, normals, distances=(0.5, 0.2), iterations: int = 6,
