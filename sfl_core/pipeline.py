@@ -38,7 +38,7 @@ from .labeller.flow import box_transforms, ground_rises, rigid_flow, vertical_of
 from .labeller.keep import assign_points, keep_boxes
 from .labeller.movers import find_movers
 from .labeller.optimize import optimize_motion
-from .ops.boxes import bev_iou
+from .ops.boxes import bev_iou, grown_box
 from .ops.knn import NNIndex
 from .ops.so3 import is_rigid
 from .preprocess.pipeline import PreparedPair, preprocess
@@ -170,12 +170,15 @@ def estimate(
         valid2 = pair.valid2 & np.isfinite(pair.pc2).all(axis=1)
         hinted = ~kept & (res.motion_prob >= cfg.movers.hint_probability)
         small = np.flatnonzero(kept & (tight[:, 3] < cfg.movers.refit_length))
+        big = np.flatnonzero(kept & (tight[:, 3] >= cfg.movers.refit_length)
+                             & (np.hypot(chosen.motion[:, 1], chosen.motion[:, 2]) >= cfg.movers.min_motion))
         found = find_movers(
             pair.pc1, prep.crop1 & ~ground1 & finite & (point_box < 0), ground1,
             pair.pc2[prep.crop2 & ~prep.ground2 & valid2], res.ego_T, cfg.movers,
             sample_rows=prep.idx1, index=index, tgt_normals=prep.normals2,
             hints=(res.boxes[hinted], res.motion[hinted]),
             refits=(tuple(np.flatnonzero(point_box == k) for k in small), tight[small], chosen.motion[small]),
+            moving=(tight[big], chosen.motion[big]),
             sensor=tuple(cfg.preprocess.sensor_origin),
         )
         n_movers = found.n
@@ -186,6 +189,14 @@ def estimate(
             elif action == "drop":
                 kept[k] = False
                 point_box[point_box == k] = -1
+        for j, rows in found.joins:
+            # The part of a moving object its box left out moves with it; the box grows to hold it.
+            k = big[j]
+            point_box[rows] = k
+            counts = counts.copy()
+            counts[k] += len(rows)
+            tight = tight.copy()
+            tight[k] = grown_box(tight[k], pair.pc1[rows])
         if found.n:
             for j, rows in enumerate(found.rows):
                 point_box[rows] = len(tight) + j

@@ -12,6 +12,7 @@ from sfl_core.labeller.movers import (
     _batched_shift_icp,
     _dense_candidates,
     _GroundHeight,
+    _join_moving,
     _moving_part,
     _object_rows,
     _observed_shift,
@@ -360,3 +361,28 @@ def test_moving_part_keeps_the_rows_that_move_and_leaves_what_stands_beside_them
     assert np.isin(rows[~car], part).mean() < 0.2
     # A shift that moves nothing better than the ego motion leaves no part.
     assert len(_moving_part(pts1, rows, np.eye(4), NNIndex(pts1), normals, np.zeros(2), cfg)) == 0
+
+
+def test_a_piece_beside_a_moving_box_joins_it_when_the_box_motion_fits_it():
+    rng = np.random.default_rng(13)
+    cfg = MoversConfig()
+    # A far car's lower body is boxed and drives 0.8 m in x; its roof, left out, is a candidate.
+    body = np.vstack([_plane_points(rng, (28.0, 0.0, 0.5), (-1.0, 0.0, 0.0), 1.0, 120),
+                      _plane_points(rng, (29.5, -1.0, 0.5), (0.0, -1.0, 0.0), 1.0, 120)])
+    roof = _plane_points(rng, (29.0, 0.0, 1.2), (-0.5, 0.0, 1.0), 0.8, 40)
+    post = _blob(rng, (26.0, 3.0, 0.0), 40, size=(0.2, 0.2, 2.0))  # stands still, also a candidate
+    step = np.array([0.8, 0.0, 0.0])
+    target = np.vstack([body + step, roof + step, post])
+    from sfl_core.preprocess.normals import estimate_normals
+
+    normals = estimate_normals(target.astype(np.float32), knn=12).astype(np.float64)
+    pts1 = np.vstack([body, roof, post])
+    roof_rows = np.arange(len(body), len(body) + len(roof))
+    post_rows = np.arange(len(body) + len(roof), len(pts1))
+    box = np.array([28.8, -0.3, 0.5, 2.0, 1.6, 1.0, 0.0])
+    moving = (box[None], np.array([[0.0, 0.8, 0.0]]))
+    joins = _join_moving(pts1, [roof_rows, post_rows], moving, np.eye(4), NNIndex(target), normals, cfg)
+    assert len(joins) == 1 and joins[0][0] == 0 and np.array_equal(joins[0][1], roof_rows)
+    # The same roof beside a box that does not move the way it does stays a candidate of its own.
+    still = (box[None], np.array([[0.0, 0.0, 0.8]]))
+    assert _join_moving(pts1, [roof_rows], still, np.eye(4), NNIndex(target), normals, cfg) == []

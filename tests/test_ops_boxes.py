@@ -342,3 +342,18 @@ def test_a_shared_point_tree_gives_the_same_answers():
         for a, b in zip(box_point_pairs(tree, boxes, margin=margin), box_point_pairs(pts, boxes, margin=margin)):
             np.testing.assert_array_equal(a, b)
     assert (points_in_boxes(tree, boxes) >= 0).any()
+
+
+def test_grown_box_is_the_smallest_box_of_the_same_heading_holding_box_and_points():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        b = np.r_[rng.uniform(-10, 10, 2), rng.uniform(0, 1), rng.uniform(1, 5, 3), rng.uniform(-np.pi, np.pi)]
+        pts = b[:3] + rng.normal(0, 3, (rng.integers(1, 30), 3))
+        g = ob.grown_box(b, pts)
+        assert g[6] == b[6]
+        # Naive oracle: the extremes of the box's corners and the points, in the box's own axes.
+        local = ob.points_to_box_frame(np.vstack([ob.box_corners(b[None])[0], pts]), b)
+        np.testing.assert_allclose(g[3:6], np.ptp(local, axis=0), atol=1e-9)
+        inside = ob.points_in_boxes(np.vstack([pts, ob.box_corners(b[None])[0]]), g[None], margin=1e-6)
+        assert (inside == 0).all()
+    np.testing.assert_allclose(ob.grown_box(b, np.zeros((0, 3))), b)

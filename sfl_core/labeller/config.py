@@ -454,6 +454,9 @@ class MoversConfig:
     split_min_motion: float = 0.075
     """Such a part, chosen for fitting the shift, must move at least this far (m per scan; 1.5
     times ``min_motion``: a tree's trunk and crown at 28 m fit a 5 cm step by chance)."""
+    join_reach: float = 1.0
+    """A candidate's rows within this (m) of a kept moving box move with it when its motion fits
+    them (``min_gain``, ``max_ratio``): the part of the object its box left out."""
     few_rows: int = 80
     """A small object (see ``small_length``) of fewer full-resolution rows than this (a far
     pedestrian) is scored and registered point to point: a dozen rows give no reliable normals."""

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..frames import apply_transform
-from ..ops.boxes import PointTree, box_point_pairs, points_in_boxes
+from ..ops.boxes import PointTree, box_point_pairs, grown_box, points_in_boxes
 from ..ops.knn import NNIndex
 from ..ops.planar_icp import apply_planar_motion, planar_icp
 from ..ops.robust import tukey_weights
@@ -71,6 +71,9 @@ class Movers:
     ``"drop"`` it (its motion is one it cannot make)."""
     refit_motion: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     """(R,3) the new motions of the refitted boxes (NaN where not ``"move"``)."""
+    joins: tuple[tuple[int, np.ndarray], ...] = ()
+    """``(k, rows)``: rows of ``points1`` that move with moving box k of ``moving`` (its index
+    there): a part of that object its box left out (a far car's roof), which its motion fits."""
 
     @property
     def n(self) -> int:
@@ -96,6 +99,7 @@ def find_movers(
     tgt_normals: np.ndarray,
     hints: tuple[np.ndarray, np.ndarray] | None = None,
     refits: tuple[tuple[np.ndarray, ...], np.ndarray, np.ndarray] | None = None,
+    moving: tuple[np.ndarray, np.ndarray] | None = None,
     sensor: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> Movers:
     """Find movers among the source rows ``free`` (module docstring).
@@ -108,6 +112,8 @@ def find_movers(
     its normals. hints: optional (boxes (H,7), motions (H,3)) the optimiser held moving.
     refits: optional (rows (R arrays), boxes (R,7), motions (R,3)) of kept boxes to register again
     at full resolution (small ones, whose sampled rows are too few to trust; see :func:`_refit`).
+    moving: optional (boxes (K,7), motions (K,3)) of the kept moving boxes, whose motion a
+    candidate beside one may share (:func:`_join_moving`).
     sensor: (3,) the lidar's position (normals face it).
     """
     n_refits = 0 if refits is None else len(refits[1])
@@ -139,12 +145,28 @@ def find_movers(
             new_motion[r] = m
     if not groups:
         return Movers(np.zeros((0, 7)), np.zeros((0, 3)), (), np.zeros(0), tuple(actions), new_motion)
+    claimed = np.zeros(len(points1), bool)
+    joins = _join_moving(points1, cores, moving, ego_T, target, normals, config) if moving is not None else []
+    for _, rows in joins:
+        claimed[rows] = True
     shifts, how = _screen(points1, cores, rects, hint_of, ego_T, target, normals, config, rng)
     passed = how != FAILED
-    claimed = np.zeros(len(points1), bool)
     boxes, motions, taken_rows, gains = [], [], [], []
+
+    def join_found(pieces) -> None:
+        """Pieces beside a mover found here that its motion fits join it."""
+        if not boxes:
+            return
+        for j, rows in _join_moving(points1, [p[~claimed[p]] for p in pieces], (np.asarray(boxes), np.asarray(motions)),
+                                    ego_T, target, normals, config):
+            claimed[rows] = True
+            taken_rows[j] = np.union1d(taken_rows[j], rows)
+            boxes[j] = grown_box(boxes[j], points1[rows])
+
     for g in np.flatnonzero(passed):
         rows = _object_rows(points1, movable, tree, ground, rects[g], config)
+        rows = rows[~claimed[rows]]
+        join_found([rows])
         rows = rows[~claimed[rows]]
         if how[g] == SPLIT:
             rows = _moving_part(points1, rows, ego_T, target, normals, shifts[g], config)
@@ -166,10 +188,43 @@ def find_movers(
         motions.append(motion)
         taken_rows.append(rows)
         gains.append(gain)
+    join_found([cores[g] for g in np.flatnonzero(~passed)])
+    joined = tuple(joins)
     if not boxes:
-        return Movers(np.zeros((0, 7)), np.zeros((0, 3)), (), np.zeros(0), tuple(actions), new_motion)
+        return Movers(np.zeros((0, 7)), np.zeros((0, 3)), (), np.zeros(0), tuple(actions), new_motion, joined)
     return Movers(np.asarray(boxes), np.asarray(motions), tuple(taken_rows), np.asarray(gains), tuple(actions),
-                  new_motion)
+                  new_motion, joined)
+
+
+def _join_moving(points1, cores, moving, ego_T, index, normals, config) -> list[tuple[int, np.ndarray]]:
+    """``[(k, rows)]``: the candidates' rows (``cores``, rows of ``points1``) within ``join_reach``
+    of moving box k (``moving`` = (boxes (K,7), motions (K,3)), motion relative to the ego motion
+    about the box's ego-moved centre) that its motion brings to the target clearly better than
+    the ego motion does (``min_gain``, ``max_ratio``): the rest of an object its box left out."""
+    boxes, motions = moving
+    if len(boxes) == 0:
+        return []
+    grown = np.asarray(boxes, dtype=np.float64).copy()
+    grown[:, 3:6] += 2 * config.join_reach
+    out, taken = [], np.zeros(len(points1), bool)
+    for rows in cores:
+        rows = rows[~taken[rows]]
+        if len(rows) < config.min_points:
+            continue
+        inside = points_in_boxes(points1[rows], grown)
+        for k in np.unique(inside[inside >= 0]):
+            near = rows[inside == k]
+            if len(near) < config.min_points:
+                continue
+            warped = apply_transform(ego_T, points1[near], dtype=np.float64)
+            centre = apply_transform(ego_T, boxes[k][None, :3], dtype=np.float64)[0]
+            d0 = plane_residual(warped, index, normals, mix=0.01, tau=config.tau, slack=config.slack).mean()
+            d1 = plane_residual(apply_planar_motion(warped, centre, motions[k]), index, normals, mix=0.01,
+                                tau=config.tau, slack=config.slack).mean()
+            if d0 - d1 >= config.min_gain and d1 <= config.max_ratio * d0:
+                out.append((int(k), near))
+                taken[near] = True
+    return out
 
 
 def _moving_part(points1, rows, ego_T, index, normals, shift, config) -> np.ndarray:

@@ -25,6 +25,7 @@ from .boxes import boxes_to_corners as boxes_to_corners
 from .boxes import boxes_to_local as boxes_to_local
 from .boxes import points_in_boxes as points_in_boxes
 from .boxes import points_in_boxes_mask as points_in_boxes_mask
+from .boxes import grown_box as grown_box
 from .boxes import points_to_box_frame as points_to_box_frame
 from .boxes import tighten_boxes as tighten_boxes
 from .boxes import yaw_to_matrix as yaw_to_matrix
@@ -64,6 +65,7 @@ __all__ = [
     "planar_icp",
     "points_in_boxes",
     "points_in_boxes_mask",
+    "grown_box",
     "points_to_box_frame",
     "rotation_about_point",
     "se3_compose",

@@ -155,6 +155,24 @@ def points_to_box_frame(points: np.ndarray, box: np.ndarray) -> np.ndarray:
     return boxes_to_local(points, b[None])[0]
 
 
+def grown_box(box: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The smallest box with ``box``'s heading that holds both ``box`` and ``points``.
+
+    box: (7,) float [x, y, z, l, w, h, yaw], sensor frame. points: (N, 3) float, same frame.
+    Returns (7,) float64; ``box`` itself (as float64) when ``points`` is empty.
+    """
+    b = np.asarray(box, dtype=np.float64)
+    local = points_to_box_frame(points, b)
+    if len(local) == 0:
+        return b.copy()
+    half = b[3:6] / 2
+    lo, hi = np.minimum(-half, local.min(axis=0)), np.maximum(half, local.max(axis=0))
+    mid = (lo + hi) / 2
+    c, s = np.cos(b[6]), np.sin(b[6])
+    centre = b[:3] + np.array([c * mid[0] - s * mid[1], s * mid[0] + c * mid[1], mid[2]])
+    return np.array([*centre, *(hi - lo), b[6]])
+
+
 def boxes_to_local(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """Coordinates of every point in every box's frame; dense, so for small ``K * N`` only.
 
