@@ -460,6 +460,9 @@ class MoversConfig:
     few_rows: int = 80
     """A small object (see ``small_length``) of fewer full-resolution rows than this (a far
     pedestrian) is scored and registered point to point: a dozen rows give no reliable normals."""
+    small_verify_rows: int = 200
+    """A pedestrian-sized candidate of at most this many rows goes on to the verification's grid
+    when its screen fails (its step hides in a dozen sampled normals as a far pedestrian's does)."""
     few_max_motion: float = 0.3
     """Such an object moves at most this far (m per scan: a running pedestrian); a longer step
     found for a dozen rows matches them to another object."""

@@ -456,7 +456,8 @@ def _screen(points1, objects, rects, hint_of, ego_T, index, normals, config, rng
     # An object of a few rows has too few normals for one ICP from no motion to find its step (a
     # far pedestrian's 18 rows): it goes to the verification's grid when the ego motion leaves
     # it far enough from the target.
-    few = np.array([len(o) for o in objects]) <= per_object
+    n_rows = np.array([len(o) for o in objects])
+    few = (n_rows <= per_object) | ((gain == config.small_min_gain) & (n_rows <= config.small_verify_rows))
     how = np.where(passed, PASSED, FAILED).astype(np.int8)
     how[~passed & few & (sizes >= config.min_points) & (base >= gain)] = FEW_ROWS
     # A slow mover beside something that stands (a car's corner by a bush) is one candidate whose
