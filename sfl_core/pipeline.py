@@ -20,6 +20,7 @@ final ego motion is from the pose.
 
 from __future__ import annotations
 
+import importlib
 import json
 import time
 from dataclasses import replace
@@ -43,6 +44,13 @@ from .ops.knn import NNIndex
 from .ops.so3 import is_rigid
 from .preprocess.pipeline import PreparedPair, preprocess
 from .types import ScanPair
+
+# The steps import Open3D (normals, pieces) and scipy's trees and graphs lazily, so that reading
+# files or scoring stays light. A fit needs them all: importing them with this module (about
+# 1.8 s) keeps the first fit of a process as fast as the next ones, and a server or a batch that
+# imports the pipeline before its first pair pays them before any pair is waiting.
+for _module in ("open3d", "scipy.spatial", "scipy.sparse.csgraph"):
+    importlib.import_module(_module)
 
 FIT_SOFTWARE = "sfl"
 
