@@ -386,3 +386,21 @@ def test_a_piece_beside_a_moving_box_joins_it_when_the_box_motion_fits_it():
     # The same roof beside a box that does not move the way it does stays a candidate of its own.
     still = (box[None], np.array([[0.0, 0.0, 0.8]]))
     assert _join_moving(pts1, [roof_rows], still, np.eye(4), NNIndex(target), normals, cfg) == []
+
+
+def test_a_few_rows_sampled_one_column_on_are_not_a_mover_but_a_walker_is():
+    cfg = MoversConfig()
+    # A post at 21 m seen as 4 columns 0.15 m apart (along y) of 12 rings 0.1 m apart; the second
+    # scan samples it 8 cm further round. Point to point, a step of a column offset fits it.
+    y, z = np.meshgrid(np.arange(4) * 0.15, np.arange(12) * 0.1)
+    post = np.c_[np.full(y.size, 21.0), y.ravel(), z.ravel()]
+    box = np.array([21.0, 0.22, 0.55, 1.0, 0.8, 1.3, 0.0])
+    normals = np.tile([-1.0, 0.0, 0.0], (len(post), 1))
+    resampled = post + [0.0, 0.08, 0.0]
+    fit = _register(post, box, np.eye(4), NNIndex(resampled), normals, np.zeros(2), None, cfg,
+                    np.random.default_rng(0))
+    assert fit is not None and abs(fit.observed[1]) >= cfg.min_motion  # the registration takes the bait ...
+    assert fit.min_step > 0.1 and not fit.passes(cfg)  # ... the verdict does not
+    walked = post + [0.0, 0.18, 0.0]
+    fit = _register(post, box, np.eye(4), NNIndex(walked), normals, np.zeros(2), None, cfg, np.random.default_rng(0))
+    assert fit.passes(cfg) and abs(fit.motion[2] - 0.18) < 0.02

@@ -442,6 +442,13 @@ class MoversConfig:
     """... needs a gain of only this (m: a pedestrian's 0.1 m step lowers the mean distance of
     rows that mostly slide along their own surface by little; one crossing 7 m ahead at 0.11 m
     per scan gains 0.009) ..."""
+    small_max_motion: float = 0.8
+    """... moves at most this far (m per scan; 8 m/s allows a cyclist whose box holds only its
+    rider): a longer motion found for one matches it to another object of the target."""
+    refit_length: float = 2.5
+    """Kept boxes shorter than this (m: pedestrians, cyclists, one face of a car) are registered
+    again at full resolution, their motion replaced when that fits their rows clearly better (by
+    ``min_gain``), and dropped when their motion is one they cannot make and nothing better passes."""
     split_gain: float = 0.02
     """A candidate that fails the screen goes on as its moving part when the rows its shift
     brings at least this much (m) closer to the target ..."""
@@ -457,22 +464,20 @@ class MoversConfig:
     join_reach: float = 1.0
     """A candidate's rows within this (m) of a kept moving box move with it when its motion fits
     them (``min_gain``, ``max_ratio``): the part of the object its box left out."""
-    few_rows: int = 80
-    """A small object (see ``small_length``) of fewer full-resolution rows than this (a far
-    pedestrian) is scored and registered point to point: a dozen rows give no reliable normals."""
     small_verify_rows: int = 200
     """A pedestrian-sized candidate of at most this many rows goes on to the verification's grid
     when its screen fails (its step hides in a dozen sampled normals as a far pedestrian's does)."""
+    few_rows: int = 80
+    """A small object (see ``small_length``) of fewer full-resolution rows than this (a far
+    pedestrian) is scored and registered point to point, as a dozen rows give no reliable
+    normals ..."""
+    few_spacing: float = 1.25
+    """... and must step at least this many times the median spacing of its rows (two scans sample
+    a far standing object at different azimuths, and a few rows match the target one column
+    on) ..."""
     few_max_motion: float = 0.3
-    """Such an object moves at most this far (m per scan: a running pedestrian); a longer step
+    """... and moves at most this far (m per scan: a running pedestrian); a longer step
     found for a dozen rows matches them to another object."""
-    small_max_motion: float = 0.8
-    """... moves at most this far (m per scan; 8 m/s allows a cyclist whose box holds only its
-    rider): a longer motion found for one matches it to another object of the target."""
-    refit_length: float = 2.5
-    """Kept boxes shorter than this (m: pedestrians, cyclists, one face of a car) are registered
-    again at full resolution, their motion replaced when that fits their rows clearly better (by
-    ``min_gain``), and dropped when their motion is one they cannot make and nothing better passes."""
 
 
 @dataclass(frozen=True)

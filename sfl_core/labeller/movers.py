@@ -437,8 +437,14 @@ def _screen(points1, objects, rects, hint_of, ego_T, index, normals, config, rng
         return np.bincount(group, weights=rows_cost(shift), minlength=G) / np.maximum(sizes, 1)
 
     base = cost(np.zeros((G, 2)))
-    best = _batched_shift_icp(warped, group, np.zeros((G, 2)), index, normals)
+    # Damped and undamped: damping keeps a few rows' unobserved direction from jumping, and slows
+    # a long step along a weakly observed one (a cyclist's 0.44 m); the better of the two stays.
+    best = _batched_shift_icp(warped, group, np.zeros((G, 2)), index, normals, damping=0.0)
     best_cost = cost(best)
+    damped = _batched_shift_icp(warped, group, np.zeros((G, 2)), index, normals)
+    c = cost(damped)
+    better = c < best_cost
+    best[better], best_cost[better] = damped[better], c[better]
     if hint_of:
         # From the hints too, on the hinted candidates' rows only.
         hinted = np.array(sorted(hint_of))
@@ -531,8 +537,10 @@ class _Fit:
         """The verdict of the module docstring."""
         return (self.gain >= self.min_gain and self.hidden <= config.max_hidden
                 and self.best_cost <= config.max_ratio * self.base
-                and float(np.hypot(*self.observed)) >= config.min_motion)
+                and float(np.hypot(*self.observed)) >= max(config.min_motion, self.min_step))
 
+    min_step: float = 0.0
+    """The least step (m) its observed part must make beyond ``min_motion`` (see ``few_spacing``)."""
     whole: bool = False
     """Give the whole registered shift as the motion, not only its observed part (a small object:
     the verdict still asks its observed part to move; see :func:`_register`)."""
@@ -600,8 +608,17 @@ def _register(pts, box, ego_T, index, normals, shift, hint, config, rng, ends=No
         c = cost(m)
         if c < best_cost:
             best, best_cost = m, c
+    min_step = 0.0
     if few:
         observed = best[1:].copy()  # a point-to-point fit of a compact object observes every direction
+        # Point to point, a few rows of something standing match the target's rows one scan
+        # column on (the two scans sample it at different azimuths): a step must be clearly
+        # longer than the rows' own spacing.
+        from scipy.spatial import cKDTree
+
+        if len(full) >= 2:
+            spacing = float(np.median(cKDTree(full).query(full, k=2)[0][:, 1]))
+            min_step = config.few_spacing * spacing
     else:
         best, best_cost = _slide(best, best_cost, cost, _end_rows(full, box, config), ego_T, centre, box, reach,
                                  index, normals, config)
@@ -613,7 +630,8 @@ def _register(pts, box, ego_T, index, normals, shift, hint, config, rng, ends=No
     # that it moves, its whole registered step is the motion (projecting a pedestrian's step on
     # the one direction its few normals observe turns it).
     return _Fit(base=base, best=best, best_cost=best_cost, observed=observed, cost=cost,
-                min_gain=_min_gain(box, config), hidden=hidden, whole=max(box[3], box[4]) < config.small_length)
+                min_gain=_min_gain(box, config), hidden=hidden, min_step=min_step,
+                whole=max(box[3], box[4]) < config.small_length)
 
 
 def _point_shift(pts: np.ndarray, index: NNIndex, start: np.ndarray, distances=(0.5, 0.25, 0.12),
