@@ -178,6 +178,7 @@ def estimate(
         valid2 = pair.valid2 & np.isfinite(pair.pc2).all(axis=1)
         hinted = ~kept & (res.motion_prob >= cfg.movers.hint_probability)
         small = np.flatnonzero(kept & (tight[:, 3] < cfg.movers.refit_length))
+        long_ = np.flatnonzero(kept & (tight[:, 3] > cfg.movers.max_face_length))
         big = np.flatnonzero(kept & (tight[:, 3] >= cfg.movers.refit_length)
                              & (np.hypot(chosen.motion[:, 1], chosen.motion[:, 2]) >= cfg.movers.min_motion))
         found = find_movers(
@@ -187,6 +188,7 @@ def estimate(
             hints=(res.boxes[hinted], res.motion[hinted]),
             refits=(tuple(np.flatnonzero(point_box == k) for k in small), tight[small], chosen.motion[small]),
             moving=(tight[big], chosen.motion[big]),
+            faces=(tuple(np.flatnonzero(point_box == k) for k in long_), tight[long_], chosen.motion[long_]),
             sensor=tuple(cfg.preprocess.sensor_origin),
         )
         n_movers = found.n
@@ -197,9 +199,15 @@ def estimate(
             elif action == "drop":
                 kept[k] = False
                 point_box[point_box == k] = -1
+        for k, ok in zip(long_, found.faces):
+            if not ok:  # a wall or fence slid along itself
+                kept[k] = False
+                point_box[point_box == k] = -1
         for j, rows in found.joins:
             # The part of a moving object its box left out moves with it; the box grows to hold it.
             k = big[j]
+            if not kept[k]:
+                continue  # dropped above: a face slid along itself
             point_box[rows] = k
             counts = counts.copy()
             counts[k] += len(rows)

@@ -11,6 +11,7 @@ from sfl_core.labeller.config import MoversConfig, resolve_labeller_config
 from sfl_core.labeller.movers import (
     _batched_shift_icp,
     _dense_candidates,
+    _face_moves,
     _GroundHeight,
     _join_moving,
     _moving_part,
@@ -404,3 +405,22 @@ def test_a_few_rows_sampled_one_column_on_are_not_a_mover_but_a_walker_is():
     walked = post + [0.0, 0.18, 0.0]
     fit = _register(post, box, np.eye(4), NNIndex(walked), normals, np.zeros(2), None, cfg, np.random.default_rng(0))
     assert fit.passes(cfg) and abs(fit.motion[2] - 0.18) < 0.02
+
+
+def test_a_long_face_sliding_along_itself_is_no_mover_but_a_car_side_with_free_ends_is():
+    rng = np.random.default_rng(14)
+    cfg = MoversConfig()
+    background = np.c_[np.full(3000, 30.0), rng.uniform(-15, 15, 3000), rng.uniform(-1, 3, 3000)]
+    fence = np.c_[rng.uniform(-4, 5, 900), np.full(900, -8.5), rng.uniform(-1.5, 0.3, 900)]  # 9 m, y = -8.5
+    views = _Views(np.vstack([fence, background]), np.vstack([fence, background]), np.zeros(3), cfg)
+    box = np.array([0.5, -8.5, -0.6, 9.0, 0.3, 1.9, 0.0])
+    assert not _face_moves(fence, box, np.array([0.0, 2.7, 0.0]), np.eye(4), views, cfg)  # along itself
+    assert _face_moves(fence, box, np.array([0.0, 0.0, 0.3]), np.eye(4), views, cfg)  # across itself
+    # A car's side, 4.5 m, its ends its own outline: its motion along itself shows at its ends.
+    side = np.c_[rng.uniform(2, 6.5, 600), np.full(600, -6.0), rng.uniform(-1.2, 0.2, 600)]
+    moved = side + [0.8, 0.0, 0.0]
+    car_views = _Views(np.vstack([side, background]), np.vstack([moved, background]), np.zeros(3), cfg)
+    car = np.array([4.25, -6.0, -0.5, 4.6, 0.3, 1.5, 0.0])
+    assert _face_moves(side, car, np.array([0.0, 0.8, 0.0]), np.eye(4), car_views, cfg)
+    # A short piece is no face to judge.
+    assert _face_moves(side[:50] * [0.3, 1, 1], car, np.array([0.0, 0.8, 0.0]), np.eye(4), car_views, cfg)

@@ -33,7 +33,7 @@ pass looks at every object-sized piece of the scene again:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -71,6 +71,9 @@ class Movers:
     ``"drop"`` it (its motion is one it cannot make)."""
     refit_motion: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     """(R,3) the new motions of the refitted boxes (NaN where not ``"move"``)."""
+    faces: tuple[bool, ...] = ()
+    """For each box given as a face (``faces`` of :func:`find_movers`): whether its motion is one
+    the scans show (False: a wall or fence slid along itself; the box should stand)."""
     joins: tuple[tuple[int, np.ndarray], ...] = ()
     """``(k, rows)``: rows of ``points1`` that move with moving box k of ``moving`` (its index
     there): a part of that object its box left out (a far car's roof), which its motion fits."""
@@ -100,6 +103,7 @@ def find_movers(
     hints: tuple[np.ndarray, np.ndarray] | None = None,
     refits: tuple[tuple[np.ndarray, ...], np.ndarray, np.ndarray] | None = None,
     moving: tuple[np.ndarray, np.ndarray] | None = None,
+    faces: tuple[tuple[np.ndarray, ...], np.ndarray, np.ndarray] | None = None,
     sensor: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> Movers:
     """Find movers among the source rows ``free`` (module docstring).
@@ -114,17 +118,20 @@ def find_movers(
     at full resolution (small ones, whose sampled rows are too few to trust; see :func:`_refit`).
     moving: optional (boxes (K,7), motions (K,3)) of the kept moving boxes, whose motion a
     candidate beside one may share (:func:`_join_moving`).
+    faces: optional (rows (F arrays), boxes (F,7), motions (F,3)) of kept moving boxes to check
+    as faces (:func:`_face_moves`).
     sensor: (3,) the lidar's position (normals face it).
     """
     n_refits = 0 if refits is None else len(refits[1])
     if not config.enabled or len(points2) < 10:
         return _none(n_refits)
+    face_ok = _face_verdicts(points1, ground1, points2, ego_T, faces, config, sensor)
     ground = _GroundHeight(points1, ground1)
     groups, hint_of = _candidates(points1, free, ground, sample_rows, ego_T, index, tgt_normals, hints, config)
     if config.dense:
         groups = groups + _dense_candidates(points1, free, ground, points2, ego_T, groups, config, sensor)
     if not groups and not n_refits:
-        return _none()
+        return replace(_none(), faces=face_ok)
     movable = np.flatnonzero(free)
     tree = PointTree(points1[movable])  # every candidate's full-resolution rows come from it
     rects = [fit_rectangle(points1[grp], pad=0.3) for grp in groups]
@@ -133,7 +140,7 @@ def find_movers(
     target, normals = _local_target(points2, points1, ego_T, rects + ([] if refits is None else list(refits[1])),
                                     config, sensor)
     if target is None:
-        return _none(n_refits)
+        return replace(_none(n_refits), faces=face_ok)
     rng = np.random.default_rng(0)
     ends = _Views(points1[np.isfinite(points1).all(axis=1) & ~ground1], points2, sensor, config)
     actions, new_motion = [], np.full((n_refits, 3), np.nan)
@@ -144,7 +151,7 @@ def find_movers(
         if m is not None:
             new_motion[r] = m
     if not groups:
-        return Movers(np.zeros((0, 7)), np.zeros((0, 3)), (), np.zeros(0), tuple(actions), new_motion)
+        return Movers(np.zeros((0, 7)), np.zeros((0, 3)), (), np.zeros(0), tuple(actions), new_motion, face_ok)
     claimed = np.zeros(len(points1), bool)
     joins = _join_moving(points1, cores, moving, ego_T, target, normals, config) if moving is not None else []
     for _, rows in joins:
@@ -191,9 +198,10 @@ def find_movers(
     join_found([cores[g] for g in np.flatnonzero(~passed)])
     joined = tuple(joins)
     if not boxes:
-        return Movers(np.zeros((0, 7)), np.zeros((0, 3)), (), np.zeros(0), tuple(actions), new_motion, joined)
+        return Movers(np.zeros((0, 7)), np.zeros((0, 3)), (), np.zeros(0), tuple(actions), new_motion, face_ok,
+                      joined)
     return Movers(np.asarray(boxes), np.asarray(motions), tuple(taken_rows), np.asarray(gains), tuple(actions),
-                  new_motion, joined)
+                  new_motion, face_ok, joined)
 
 
 def _join_moving(points1, cores, moving, ego_T, index, normals, config) -> list[tuple[int, np.ndarray]]:
@@ -246,6 +254,38 @@ def _moving_part(points1, rows, ego_T, index, normals, shift, config) -> np.ndar
         return rows[:0]
     near, _ = cKDTree(points1[rows[core]]).query(points1[rows], distance_upper_bound=config.split_eps)
     return rows[np.isfinite(near)]
+
+
+def _face_verdicts(points1, ground1, points2, ego_T, faces, config, sensor) -> tuple[bool, ...]:
+    """:func:`_face_moves` of every box of ``faces`` (see :func:`find_movers`)."""
+    if faces is None or not len(faces[1]):
+        return ()
+    ends = _Views(points1[np.isfinite(points1).all(axis=1) & ~ground1], points2, sensor, config)
+    return tuple(_face_moves(points1[rows], box, motion, ego_T, ends, config)
+                 for rows, box, motion in zip(*faces))
+
+
+def _face_moves(pts, box, motion, ego_T, ends, config) -> bool:
+    """Whether a kept box's motion (``motion`` (3,) [yaw, tx, ty] relative to the ego motion) is
+    one its rows ``pts (P,3)`` (source frame) can show. A single face (its rows within
+    ``face_thickness`` of one line) longer than ``max_face_length`` that moves mostly along
+    itself shows that only at its ends: it moves when it is at most ``end_length`` long and both
+    ends are its own outline in both scans (a car's side), not when it is longer or its ends
+    are cut (a fence, a facade: the scans sample it at other places, and the optimiser's slack
+    lets it slide)."""
+    if len(pts) < 3:
+        return True
+    u = np.array([np.cos(box[6]), np.sin(box[6])])
+    v = np.array([-u[1], u[0]])
+    thickness = float(np.ptp(pts[:, :2] @ v))
+    length = float(np.ptp(pts[:, :2] @ u))
+    if thickness >= config.face_thickness or length <= config.max_face_length:
+        return True
+    along, across = abs(float(motion[1:3] @ u)), abs(float(motion[1:3] @ v))
+    if along <= max(config.min_motion, across):
+        return True
+    moved = apply_transform(ego_T, pts, dtype=np.float64) + np.array([motion[1], motion[2], 0.0])
+    return ends.ends_free(pts, moved, u, max_length=config.end_length)
 
 
 def _plausible(pts: np.ndarray, box: np.ndarray, config: MoversConfig) -> bool:
