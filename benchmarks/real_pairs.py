@@ -13,7 +13,9 @@ ego motion and pools the synthetic seeds point by point. Baselines: zero flow, O
 point-to-plane ICP ego only (non-ground points in the box, from the identity), and for the
 ICP-Flow demo pair that method's own ``est_flow``. Hyper-parameters are per dataset preset; the
 ICP-Flow demo pair and KITTI 198-199 are held out from tuning, and ``--seed-offset 10`` scores
-synthetic seeds the tuning never saw. ``--points all`` fits on every non-ground row.
+synthetic seeds the tuning never saw. ``--points all`` fits on every non-ground row. The last
+lines count false movers per case (scored rows that stand, moved more than 5 cm beyond the ego
+motion) and the moving vehicles found on the synthetic scenes.
 """
 
 from __future__ import annotations
@@ -80,6 +82,17 @@ def load_cases(only: set[str], n_synth: int, *, n_urban: int = 0, seed_offset: i
             cases.append((f"synthetic {preset} s{s}", sim, sim.pair.ground1, sim.pair.ground2, "kitti",
                           seed_offset > 0, None))
     return cases
+
+
+def false_movers(pair, fit, mask) -> int | None:
+    """Scored rows that stand yet the fit moves by more than 5 cm beyond the ego motion (with
+    per-row dynamic truth), or more than 5 cm off an ego-only flow; None without either."""
+    far = None
+    if pair.dynamic is not None and pair.ego_flow is not None:
+        far = (np.linalg.norm(fit.flow - pair.ego_flow, axis=1) > 0.05) & mask & ~pair.dynamic
+    elif pair.flow_kind == "ego-only":
+        far = (np.linalg.norm(fit.flow - pair.flow, axis=1) > 0.05) & mask
+    return None if far is None else int(far.sum())
 
 
 def vehicles_found(sim, fit, mask) -> tuple[int, int]:
@@ -163,7 +176,7 @@ def main() -> None:
         configs[key] = (name, cfg)
 
     rows, challenge_rows, synth, times = [], [], {}, []
-    found_total = {}
+    found_total, false_rows = {}, {}
     for name, obj, g1, g2, preset, held, peer in load_cases(only, args.synthetic_seeds, n_urban=args.urban_seeds,
                                                              seed_offset=args.seed_offset):
         sim = obj if isinstance(obj, SyntheticPair) else None
@@ -177,6 +190,10 @@ def main() -> None:
         dt = time.perf_counter() - t
         times.append(dt)
         m = scene_flow_metrics(fit.flow, pair.flow, **kw)
+        n_false = false_movers(pair, fit, mask)
+        if n_false is not None:
+            key = f"synthetic {name.split()[1]}" if sim is not None else name
+            false_rows[key] = false_rows.get(key, 0) + n_false
         # Ego-only flow is right on the static world only: its rows are an "ego EPE", never ground truth.
         kind_note = {"ego-only": " [ego-only flow: ego EPE]", "pseudo": " [pseudo-labels: pseudo EPE]"}.get(pair.flow_kind, "")
         tag = f"{name}{' (held out)' if held else ''}{kind_note}"
@@ -220,6 +237,9 @@ def main() -> None:
         print(challenge_table([(f"synthetic {kind}, {seeds} pooled", pooled([r[1] for r in results]))]))
         f, tot = found_total[kind]
         print(f"moving vehicles found: {f} / {tot} ({100 * f / max(tot, 1):.0f} %)")
+    if false_rows:
+        print("\nfalse movers (scored rows that stand, moved > 0.05 m beyond the ego motion; synthetic summed over seeds): "
+              + ", ".join(f"{k} {v}" for k, v in false_rows.items()))
     if times:
         print(f"\nsfl time per pair: median {np.median(times):.2f} s, max {np.max(times):.2f} s, first "
               f"{times[0]:.2f} s (torch threads 1, in process, imports excluded)")
