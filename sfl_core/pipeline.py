@@ -203,15 +203,15 @@ def estimate(
             if not ok:  # a wall or fence slid along itself
                 kept[k] = False
                 point_box[point_box == k] = -1
+        if found.joins:
+            counts, tight = counts.copy(), tight.copy()
         for j, rows in found.joins:
             # The part of a moving object its box left out moves with it; the box grows to hold it.
             k = big[j]
             if not kept[k]:
                 continue  # dropped above: a face slid along itself
             point_box[rows] = k
-            counts = counts.copy()
             counts[k] += len(rows)
-            tight = tight.copy()
             tight[k] = grown_box(tight[k], pair.pc1[rows])
         if found.n:
             for j, rows in enumerate(found.rows):

@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from sfl_core.labeller.anchors import fit_rectangle
 from sfl_core.labeller.config import MoversConfig, resolve_labeller_config
 from sfl_core.labeller.movers import (
     _batched_shift_icp,
@@ -290,7 +291,8 @@ def test_dense_candidates_find_a_pedestrian_the_sample_never_saw():
     assert not any(np.isin(g, person_rows).mean() < 0.5 for g in found)  # the still wall is no candidate
     # Nothing moved: no candidate at all; a piece a sample candidate holds is not offered twice.
     assert _dense_candidates(pts1, free, gh, target_still, np.eye(4), [], cfg, (0.0, 0.0, 0.0)) == []
-    held = _dense_candidates(pts1, free, gh, target_moved, np.eye(4), [person_rows[:3]], cfg, (0.0, 0.0, 0.0))
+    held_rect = fit_rectangle(pts1[person_rows[:3]], pad=0.3)
+    held = _dense_candidates(pts1, free, gh, target_moved, np.eye(4), [held_rect], cfg, (0.0, 0.0, 0.0))
     assert not any(np.isin(person_rows, g).any() for g in held)
     off = dataclasses.replace(cfg, dense_min_rows=100)
     assert _dense_candidates(pts1, free, gh, target_moved, np.eye(4), [], off, (0.0, 0.0, 0.0)) == []

@@ -125,16 +125,22 @@ def find_movers(
     n_refits = 0 if refits is None else len(refits[1])
     if not config.enabled or len(points2) < 10:
         return _none(n_refits)
-    face_ok = _face_verdicts(points1, ground1, points2, ego_T, faces, config, sensor)
+    # What each scan saw along its rays; the ray indexes are built on first use, once for the
+    # face verdicts and the registrations.
+    ends = _Views(points1[np.isfinite(points1).all(axis=1) & ~ground1], points2, sensor, config)
+    face_ok = () if faces is None else tuple(_face_moves(points1[rows], box, motion, ego_T, ends, config)
+                                             for rows, box, motion in zip(*faces))
     ground = _GroundHeight(points1, ground1)
     groups, hint_of = _candidates(points1, free, ground, sample_rows, ego_T, index, tgt_normals, hints, config)
+    rects = [fit_rectangle(points1[grp], pad=0.3) for grp in groups]
     if config.dense:
-        groups = groups + _dense_candidates(points1, free, ground, points2, ego_T, groups, config, sensor)
+        dense = _dense_candidates(points1, free, ground, points2, ego_T, rects, config, sensor)
+        groups = groups + dense
+        rects = rects + [fit_rectangle(points1[grp], pad=0.3) for grp in dense]
     if not groups and not n_refits:
         return replace(_none(), faces=face_ok)
     movable = np.flatnonzero(free)
     tree = PointTree(points1[movable])  # every candidate's full-resolution rows come from it
-    rects = [fit_rectangle(points1[grp], pad=0.3) for grp in groups]
     b, q = box_point_pairs(tree, np.asarray(rects))  # sorted by box
     cores = np.split(movable[q], np.searchsorted(b, np.arange(1, len(rects))))
     target, normals = _local_target(points2, points1, ego_T, rects + ([] if refits is None else list(refits[1])),
@@ -142,7 +148,6 @@ def find_movers(
     if target is None:
         return replace(_none(n_refits), faces=face_ok)
     rng = np.random.default_rng(0)
-    ends = _Views(points1[np.isfinite(points1).all(axis=1) & ~ground1], points2, sensor, config)
     actions, new_motion = [], np.full((n_refits, 3), np.nan)
     for r in range(n_refits):
         rows, box, motion = refits[0][r], refits[1][r], refits[2][r]
@@ -254,15 +259,6 @@ def _moving_part(points1, rows, ego_T, index, normals, shift, config) -> np.ndar
         return rows[:0]
     near, _ = cKDTree(points1[rows[core]]).query(points1[rows], distance_upper_bound=config.split_eps)
     return rows[np.isfinite(near)]
-
-
-def _face_verdicts(points1, ground1, points2, ego_T, faces, config, sensor) -> tuple[bool, ...]:
-    """:func:`_face_moves` of every box of ``faces`` (see :func:`find_movers`)."""
-    if faces is None or not len(faces[1]):
-        return ()
-    ends = _Views(points1[np.isfinite(points1).all(axis=1) & ~ground1], points2, sensor, config)
-    return tuple(_face_moves(points1[rows], box, motion, ego_T, ends, config)
-                 for rows, box, motion in zip(*faces))
 
 
 def _face_moves(pts, box, motion, ego_T, ends, config) -> bool:
@@ -414,26 +410,25 @@ def _voxel_rows(points: np.ndarray, rows: np.ndarray, cell: float) -> np.ndarray
     return np.sort(rows[first])
 
 
-def _dense_candidates(points1, free, ground, points2, ego_T, groups, config, sensor) -> list[np.ndarray]:
+def _dense_candidates(points1, free, ground, points2, ego_T, rects, config, sensor) -> list[np.ndarray]:
     """Candidates the sample cannot show: the connected pieces of every free row (one per
     ``dense_voxel`` voxel) that no sample candidate already covers, scored against the whole
     target scan (one row per half-size voxel, with its normals) as
     :func:`_candidates` scores the sample, and holding at least ``dense_min_rows`` voxels.
 
     A pedestrian at 20 m has a dozen rows and one or two of them sampled, a far car twenty;
-    here every one of their voxels counts. Returns at most ``dense_candidates`` row arrays
-    (rows of ``points1``), the farthest from the target first."""
+    here every one of their voxels counts. rects: the sample candidates' rectangles (list of
+    (7,) boxes); their rows are not looked at twice. Returns at most ``dense_candidates`` row
+    arrays (rows of ``points1``), the farthest from the target first."""
     rows = _voxel_rows(points1, np.flatnonzero(free), config.dense_voxel)
-    if len(rows) == 0 or len(points2) < 10:
+    if len(rows) == 0:
         return []
     height = ground(rows)
     rows = rows[(height >= config.min_height) & (height < config.max_size[2])]
     if len(rows) < config.dense_min_rows:
         return []
-    if groups:
-        # Pieces a sample candidate already holds are not looked at twice.
-        rects = np.asarray([fit_rectangle(points1[g], pad=0.3) for g in groups])
-        rows = rows[points_in_boxes(points1[rows], rects) < 0]
+    if rects:
+        rows = rows[points_in_boxes(points1[rows], np.asarray(rects)) < 0]
         if len(rows) < config.dense_min_rows:
             return []
     warped = apply_transform(ego_T, points1[rows], dtype=np.float64)
@@ -473,10 +468,14 @@ def _screen(points1, objects, rects, hint_of, ego_T, index, normals, config, rng
         moved = warped + np.column_stack([shift[group], np.zeros(len(group))])
         return plane_residual(moved, index, normals, mix=0.01, tau=config.tau, slack=config.slack)
 
-    def cost(shift):
-        return np.bincount(group, weights=rows_cost(shift), minlength=G) / np.maximum(sizes, 1)
+    def mean_of(d):
+        return np.bincount(group, weights=d, minlength=G) / np.maximum(sizes, 1)
 
-    base = cost(np.zeros((G, 2)))
+    def cost(shift):
+        return mean_of(rows_cost(shift))
+
+    still = rows_cost(np.zeros((G, 2)))  # each row's distance under the ego motion
+    base = mean_of(still)
     # Damped and undamped: damping keeps a few rows' unobserved direction from jumping, and slows
     # a long step along a weakly observed one (a cyclist's 0.44 m); the better of the two stays.
     best = _batched_shift_icp(warped, group, np.zeros((G, 2)), index, normals, damping=0.0)
@@ -511,7 +510,7 @@ def _screen(points1, objects, rects, hint_of, ego_T, index, normals, config, rng
     # part of their own, verified alone.
     open_ = (how == FAILED) & (sizes >= config.min_points) & (np.linalg.norm(best, axis=1) >= config.min_motion)
     if open_.any():
-        row_gain = rows_cost(np.zeros((G, 2))) - rows_cost(best)
+        row_gain = still - rows_cost(best)
         part = row_gain >= config.split_gain
         n_part = np.bincount(group, weights=part, minlength=G)
         part_gain = np.bincount(group, weights=np.where(part, row_gain, 0.0), minlength=G) / np.maximum(n_part, 1)
@@ -568,6 +567,11 @@ class _Fit:
     min_gain: float
     hidden: float = 0.0
     """The share of the object's old place the target scan hides (:meth:`_Views.hidden_share`)."""
+    min_step: float = 0.0
+    """The least step (m) its observed part must make beyond ``min_motion`` (see ``few_spacing``)."""
+    whole: bool = False
+    """Give the whole registered shift as the motion, not only its observed part (a small object:
+    the verdict still asks its observed part to move; see :func:`_register`)."""
 
     @property
     def gain(self) -> float:
@@ -579,11 +583,6 @@ class _Fit:
                 and self.best_cost <= config.max_ratio * self.base
                 and float(np.hypot(*self.observed)) >= max(config.min_motion, self.min_step))
 
-    min_step: float = 0.0
-    """The least step (m) its observed part must make beyond ``min_motion`` (see ``few_spacing``)."""
-    whole: bool = False
-    """Give the whole registered shift as the motion, not only its observed part (a small object:
-    the verdict still asks its observed part to move; see :func:`_register`)."""
 
     @property
     def motion(self) -> np.ndarray:
