@@ -367,9 +367,23 @@ def test_a_missed_mover_is_added_in_the_browser_fitted_accepted_and_exported(bro
     new = added["box"]["box"]
     assert np.hypot(*(np.array(added["box"]["centre"][:2]) - box["centre"][:2])) < 0.5, added["box"]
     size = _gui_inputs(frame, "Size l/w/h (m)")
+
+    def shown(i):
+        try:
+            return float(size.nth(i).input_value())
+        except ValueError:
+            return float("nan")
+
+    # The panel shows the added box before anyone types into it: typed sooner, the panel's own
+    # refresh for the new box lands after the first field and puts its template size back (a lost
+    # length, about one run in three).
+    _until(lambda: all(abs(shown(i) - added["box"]["size"][i]) < 0.01 for i in range(3)),
+           lambda: f"the panel does not show the added box: {[shown(i) for i in range(3)]}, {added['box']}")
     for i, v in enumerate(box["size"]):
         size.nth(i).fill(f"{v + 0.3:.2f}")
         size.nth(i).press("Enter")
+        _until(lambda: abs(_draft(page)["box"]["size"][i] - round(v + 0.3, 2)) < 0.006,
+               lambda: f"size {i} was not set: {_draft(page)['box']}")
     heading = _gui_inputs(frame, "Heading (deg)")
     heading.fill(f"{np.degrees(box['yaw']):.1f}")
     heading.press("Enter")
