@@ -220,7 +220,10 @@ def test_object_rows_hold_every_row_the_exact_pieces_join():
     from sfl_core.ops.boxes import PointTree
 
     rect = np.array([10.0, 0.0, 0.85, 4.0, 2.0, 1.3, 0.0])
-    got = _object_rows(pts, movable, PointTree(pts[movable]), _GroundHeight(pts, is_ground), rect, cfg)
+    far = np.array([15.5, 0.0, 0.85, 1.0, 2.0, 1.3, 0.0])  # queried together, each its own pieces
+    got, got_far = _object_rows(pts, movable, PointTree(pts[movable]), _GroundHeight(pts, is_ground),
+                                [rect, far], cfg)
+    assert set(got_far) == set(range(1100, 1300))
     labels = _exact_pieces(pts[movable], cfg.segment_eps)
     inside = np.abs(pts[movable, 0] - 10.0) < 2.0
     want = movable[np.isin(labels, np.unique(labels[inside]))]

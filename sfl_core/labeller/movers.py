@@ -33,6 +33,7 @@ pass looks at every object-sized piece of the scene again:
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -175,8 +176,8 @@ def find_movers(
             taken_rows[j] = np.union1d(taken_rows[j], rows)
             boxes[j] = grown_box(boxes[j], points1[rows])
 
-    for g in np.flatnonzero(passed):
-        rows = _object_rows(points1, movable, tree, ground, rects[g], config)
+    for g, rows in zip(np.flatnonzero(passed), _object_rows(points1, movable, tree, ground,
+                                                            [rects[g] for g in np.flatnonzero(passed)], config)):
         rows = rows[~claimed[rows]]
         join_found([rows])
         rows = rows[~claimed[rows]]
@@ -301,9 +302,8 @@ def _local_target(points2, points1, ego_T, rects, config, sensor, reach: float =
 
     centres = apply_transform(ego_T, np.array([r[:3] for r in rects]), dtype=np.float64)
     radii = np.array([0.5 * np.hypot(r[3], r[4]) for r in rects]) + reach + config.search + config.tau
-    tree = cKDTree(points2[:, :2])
-    near = np.unique(np.concatenate([np.asarray(tree.query_ball_point(c[:2], r), dtype=np.int64)
-                                     for c, r in zip(centres, radii)]))
+    lists = cKDTree(points2[:, :2]).query_ball_point(centres[:, :2], radii, return_sorted=False)
+    near = np.unique(np.fromiter(itertools.chain.from_iterable(lists), dtype=np.int64))
     if len(near) < 10:
         return None, None
     local = points2[near].astype(np.float64)
@@ -325,43 +325,72 @@ class _GroundHeight:
         finite = np.isfinite(points[:, 2])
         self.lowest = float(points[finite, 2].min()) if finite.any() else 0.0
 
+        self.known = np.full(len(points), np.nan)  # each row's height, once asked for
+
     def __call__(self, rows: np.ndarray) -> np.ndarray:
-        z = self.points[rows, 2].astype(np.float64)
+        rows = np.asarray(rows, dtype=np.int64)
         if self.tree is None or len(rows) == 0:
-            return z - self.lowest
-        _, idx = self.tree.query(self.points[rows, :2], k=self.k)
-        return z - np.median(self.ground[idx, 2], axis=1)
+            return self.points[rows, 2].astype(np.float64) - self.lowest
+        todo = np.unique(rows[np.isnan(self.known[rows])])
+        if len(todo):
+            _, idx = self.tree.query(self.points[todo, :2], k=self.k)
+            self.known[todo] = self.points[todo, 2].astype(np.float64) - np.median(self.ground[idx, 2], axis=1)
+        return self.known[rows]
 
 
-def _object_rows(points1, movable, tree, ground, rect, config, reach: float = 2.5):
-    """An object's full-resolution rows: the movable rows near its candidate rectangle ``rect``
-    (grown by ``reach``), below the top of ``max_size`` above the ground, in the connected pieces
-    (``segment_eps`` apart at most) that touch the rectangle itself."""
-    from scipy.sparse import coo_matrix
+def _object_rows(points1, movable, tree, ground, rects, config, reach: float = 2.5) -> list[np.ndarray]:
+    """Each candidate's full-resolution rows, sorted: the movable rows near its rectangle (one of
+    ``rects``, a (K,7) array, grown by ``reach``), below the top of ``max_size`` above the
+    ground, in the connected pieces (``segment_eps`` apart at most) that touch the rectangle
+    itself. One box query and one ground lookup serve every candidate; the pieces are each
+    candidate's own, within its grown rectangle."""
+    from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    wide = rect.copy()
-    wide[3:5] += 2 * reach
-    near = movable[points_in_boxes(tree, wide[None]) == 0]
-    near = near[ground(near) < config.max_size[2]]
-    if len(near) == 0:
-        return near
-    inside = points_in_boxes(points1[near], rect[None]) == 0
+    rects = np.asarray(rects, dtype=np.float64).reshape(-1, 7)
+    if len(rects) == 0:
+        return []
+    wide = rects.copy()
+    wide[:, 3:5] += 2 * reach
+    b, q = box_point_pairs(tree, wide)  # sorted by box, then row
+    used, inv = np.unique(q, return_inverse=True)
+    low = (ground(movable[used]) < config.max_size[2])[inv.reshape(-1)]
+    b, near = b[low], movable[q[low]]
+    # Whether each row lies in its own candidate's rectangle (the box test of ``points_in_boxes``).
+    d = points1[near].astype(np.float64) - rects[b, :3]
+    c, s = np.cos(rects[b, 6]), np.sin(rects[b, 6])
+    half = 0.5 * rects[b, 3:6]
+    inside = (np.abs(c * d[:, 0] + s * d[:, 1]) <= half[:, 0]) & (np.abs(-s * d[:, 0] + c * d[:, 1]) <= half[:, 1]) \
+        & (np.abs(d[:, 2]) <= half[:, 2])
     # Rows a few cm apart join anyway: connect one row per small voxel (a car beside the sensor
     # has 20k rows and millions of pairs within ``segment_eps``), then give each row its voxel's
     # piece. Voxels join within ``segment_eps`` plus a voxel's diagonal, so that every pair of
     # rows closer than ``segment_eps`` still joins (a piece only grows, and a grown piece is less
     # often a plausible mover).
     cell = config.segment_eps / 10.0
-    keys, voxel = np.unique(np.floor(points1[near] / cell).astype(np.int64), axis=0, return_inverse=True)
-    voxel = voxel.reshape(-1)
-    centres = (keys + 0.5) * cell  # within half a diagonal of each of the voxel's rows
-    pairs = cKDTree(centres).query_pairs(config.segment_eps + np.sqrt(3.0) * cell, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(keys), len(keys)))
-    _, labels = connected_components(graph, directed=False)
-    labels = labels[voxel]
-    return np.sort(near[np.isin(labels, np.unique(labels[inside]))])
+    keys = np.floor(points1[near] / cell).astype(np.int64)
+    radius = config.segment_eps + np.sqrt(3.0) * cell
+    cuts = np.searchsorted(b, np.arange(len(rects) + 1))
+    out = []
+    for k in range(len(rects)):
+        at = slice(cuts[k], cuts[k + 1])
+        rows, key = near[at], keys[at]
+        if not inside[at].any():
+            out.append(rows[:0])
+            continue
+        key = key - key.min(axis=0)
+        span = key.max(axis=0) + 1
+        flat, voxel = np.unique((key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2], return_inverse=True)
+        voxel = voxel.reshape(-1)
+        zy, x = np.divmod(flat, span[2])
+        centres = (np.column_stack([zy // span[1], zy % span[1], x]) + 0.5) * cell
+        pairs = cKDTree(centres).query_pairs(radius, output_type="ndarray")
+        graph = csr_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(len(flat), len(flat)))
+        _, labels = connected_components(graph, directed=False)
+        labels = labels[voxel]
+        out.append(rows[np.isin(labels, labels[inside[at]])])
+    return out
 
 
 def _candidates(points1, free, ground, sample_rows, ego_T, index, tgt_normals, hints, config):
@@ -385,11 +414,18 @@ def _candidates(points1, free, ground, sample_rows, ego_T, index, tgt_normals, h
             groups.append(rows[members])
     if hints is not None and len(hints[0]):
         inside = points_in_boxes(points1[rows], hints[0], margin=0.2) if len(rows) else np.zeros(0, np.int64)
+        # The segments are disjoint: which one holds each row answers their overlaps at once.
+        n_segments = len(groups)
+        segment_of = np.full(len(points1), n_segments, dtype=np.int64)
+        for g, grp in enumerate(groups):
+            segment_of[grp] = g
         for k in range(len(hints[0])):
             members = rows[inside == k]
             if len(members) < config.min_residual_rows:
                 continue
-            overlap = [g for g, grp in enumerate(groups) if np.isin(members, grp).mean() > 0.3]
+            share = np.bincount(segment_of[members], minlength=n_segments + 1)[:n_segments] / len(members)
+            overlap = [int(g) for g in np.flatnonzero(share > 0.3)] + [
+                g for g in range(n_segments, len(groups)) if np.isin(members, groups[g]).mean() > 0.3]
             if overlap:
                 hint_of.setdefault(overlap[0], hints[1][k])
             else:
