@@ -90,6 +90,15 @@ def _none(n_refits: int = 0) -> Movers:
                   np.full((n_refits, 3), np.nan))
 
 
+def _distance(pts: np.ndarray, index: NNIndex, normals: np.ndarray, config: MoversConfig, *,
+              slack: float | None = None) -> np.ndarray:
+    """Each row's distance to the target as this pass scores it, ``(P,)``: :func:`plane_residual`
+    with a 1 % point-to-point part, truncated at ``tau``, the tangential ``slack`` (``config.slack``
+    unless given). pts: (P,3) target frame; index, normals: the target rows and their normals."""
+    return plane_residual(pts, index, normals, mix=0.01, tau=config.tau,
+                          slack=config.slack if slack is None else slack)
+
+
 def find_movers(
     points1: np.ndarray,
     free: np.ndarray,
@@ -232,9 +241,8 @@ def _join_moving(points1, cores, moving, ego_T, index, normals, config) -> list[
                 continue
             warped = apply_transform(ego_T, points1[near], dtype=np.float64)
             centre = apply_transform(ego_T, boxes[k][None, :3], dtype=np.float64)[0]
-            d0 = plane_residual(warped, index, normals, mix=0.01, tau=config.tau, slack=config.slack).mean()
-            d1 = plane_residual(apply_planar_motion(warped, centre, motions[k]), index, normals, mix=0.01,
-                                tau=config.tau, slack=config.slack).mean()
+            d0 = _distance(warped, index, normals, config).mean()
+            d1 = _distance(apply_planar_motion(warped, centre, motions[k]), index, normals, config).mean()
             if d0 - d1 >= config.min_gain and d1 <= config.max_ratio * d0:
                 out.append((int(k), near))
                 taken[near] = True
@@ -252,9 +260,8 @@ def _moving_part(points1, rows, ego_T, index, normals, shift, config) -> np.ndar
     from scipy.spatial import cKDTree
 
     warped = apply_transform(ego_T, points1[rows], dtype=np.float64)
-    d0 = plane_residual(warped, index, normals, mix=0.01, tau=config.tau, slack=config.slack)
-    d1 = plane_residual(warped + np.array([shift[0], shift[1], 0.0]), index, normals, mix=0.01, tau=config.tau,
-                        slack=config.slack)
+    d0 = _distance(warped, index, normals, config)
+    d1 = _distance(warped + np.array([shift[0], shift[1], 0.0]), index, normals, config)
     core = d0 - d1 >= config.split_gain
     if not core.any():
         return rows[:0]
@@ -402,7 +409,7 @@ def _candidates(points1, free, ground, sample_rows, ego_T, index, tgt_normals, h
     groups, hint_of = [], {}
     if len(rows) >= config.min_residual_rows:
         warped = apply_transform(ego_T, points1[rows], dtype=np.float64)
-        d = plane_residual(warped, index, tgt_normals, mix=0.01, tau=config.tau, slack=config.detect_slack)
+        d = _distance(warped, index, tgt_normals, config, slack=config.detect_slack)
         labels = segments(points1[rows], eps=config.segment_eps)
         for sid in np.unique(labels[labels >= 0]):
             members = np.flatnonzero(labels == sid)
@@ -470,7 +477,7 @@ def _dense_candidates(points1, free, ground, points2, ego_T, rects, config, sens
     warped = apply_transform(ego_T, points1[rows], dtype=np.float64)
     target = points2[_voxel_rows(points2, np.arange(len(points2)), config.dense_voxel / 2)].astype(np.float64)
     normals = estimate_normals(target.astype(np.float32), knn=12, sensor_origin=sensor).astype(np.float64)
-    d = plane_residual(warped, NNIndex(target), normals, mix=0.01, tau=config.tau, slack=config.detect_slack)
+    d = _distance(warped, NNIndex(target), normals, config, slack=config.detect_slack)
     labels = segments(points1[rows], eps=config.segment_eps, min_points=1)
     out, score = [], []
     diag = np.hypot(*config.max_size[:2])
@@ -502,7 +509,7 @@ def _screen(points1, objects, rects, hint_of, ego_T, index, normals, config, rng
 
     def rows_cost(shift):
         moved = warped + np.column_stack([shift[group], np.zeros(len(group))])
-        return plane_residual(moved, index, normals, mix=0.01, tau=config.tau, slack=config.slack)
+        return _distance(moved, index, normals, config)
 
     def mean_of(d):
         return np.bincount(group, weights=d, minlength=G) / np.maximum(sizes, 1)
@@ -651,14 +658,13 @@ def _register(pts, box, ego_T, index, normals, shift, hint, config, rng, ends=No
     slack = 0.0 if few else config.slack
 
     def cost(m):
-        d = plane_residual(apply_planar_motion(warped, centre, m), index, normals, mix=0.01, tau=config.tau,
-                           slack=slack)
+        d = _distance(apply_planar_motion(warped, centre, m), index, normals, config, slack=slack)
         return float(d.mean())
 
     def grid_cost(shifts, rows):
         """Mean distance of ``warped[rows]`` moved by each x-y shift of ``shifts (S,2)``, ``(S,)``."""
         moved = warped[rows][None, :, :] + np.concatenate([shifts, np.zeros((len(shifts), 1))], 1)[:, None, :]
-        d = plane_residual(moved.reshape(-1, 3), index, normals, mix=0.01, tau=config.tau, slack=slack)
+        d = _distance(moved.reshape(-1, 3), index, normals, config, slack=slack)
         return d.reshape(len(shifts), len(rows)).mean(axis=1)
 
     base = cost(np.zeros(3))
@@ -760,8 +766,8 @@ def _slide(best, best_cost, cost, ends, ego_T, centre, box, reach, index, normal
         return best, best_cost
 
     def sharp(m):
-        return float(plane_residual(apply_planar_motion(warped, centre, m), index, normals, mix=0.01,
-                                    tau=config.tau, slack=config.slide_slack).mean())
+        moved = apply_planar_motion(warped, centre, m)
+        return float(_distance(moved, index, normals, config, slack=config.slide_slack).mean())
 
     slid = tries[int(np.argmin([sharp(m) for m in tries]))]
     c = cost(slid)
