@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -608,8 +609,10 @@ class _Fit:
     observed: np.ndarray
     cost: object
     min_gain: float
-    hidden: float = 0.0
-    """The share of the object's old place the target scan hides (:meth:`_Views.hidden_share`)."""
+    hidden_of: object = None
+    """A function of no arguments giving the share of the object's old place the target scan hides
+    (:meth:`_Views.hidden_share`), asked only when the rest of the verdict passes (the ray
+    indexes it needs are built on first use); None: nothing hides it."""
     min_step: float = 0.0
     """The least step (m) its observed part must make beyond ``min_motion`` (see ``few_spacing``)."""
     whole: bool = False
@@ -620,12 +623,16 @@ class _Fit:
     def gain(self) -> float:
         return self.base - self.best_cost
 
+    @cached_property
+    def hidden(self) -> float:
+        """The share of the object's old place the target scan hides (0 without ``hidden_of``)."""
+        return 0.0 if self.hidden_of is None else float(self.hidden_of())
+
     def passes(self, config: MoversConfig) -> bool:
         """The verdict of the module docstring."""
-        return (self.gain >= self.min_gain and self.hidden <= config.max_hidden
-                and self.best_cost <= config.max_ratio * self.base
-                and float(np.hypot(*self.observed)) >= max(config.min_motion, self.min_step))
-
+        return (self.gain >= self.min_gain and self.best_cost <= config.max_ratio * self.base
+                and float(np.hypot(*self.observed)) >= max(config.min_motion, self.min_step)
+                and self.hidden <= config.max_hidden)
 
     @property
     def motion(self) -> np.ndarray:
@@ -706,12 +713,13 @@ def _register(pts, box, ego_T, index, normals, shift, hint, config, rng, ends=No
         moved = apply_planar_motion(warped, centre, best)
         free = None if ends is None else (lambda u: ends.ends_free(pts, moved, u, max_length=config.end_length))
         observed = _observed_shift(moved, index, normals, best[1:], config, free_ends=free)
-    hidden = 0.0 if ends is None else ends.hidden_share(warped, float(np.hypot(best[1], best[2])))
+    step = float(np.hypot(best[1], best[2]))
+    hidden_of = None if ends is None else (lambda: ends.hidden_share(warped, step))
     # A small object has no face longer than itself to slide along: once its observed part shows
     # that it moves, its whole registered step is the motion (projecting a pedestrian's step on
     # the one direction its few normals observe turns it).
     return _Fit(base=base, best=best, best_cost=best_cost, observed=observed, cost=cost,
-                min_gain=_min_gain(box, config), hidden=hidden, min_step=min_step,
+                min_gain=_min_gain(box, config), hidden_of=hidden_of, min_step=min_step,
                 whole=max(box[3], box[4]) < config.small_length)
 
 
