@@ -230,12 +230,21 @@ def _join_moving(points1, cores, moving, ego_T, index, normals, config) -> list[
         return []
     grown = np.asarray(boxes, dtype=np.float64).copy()
     grown[:, 3:6] += 2 * config.join_reach
+    reach = 0.5 * np.hypot(grown[:, 3], grown[:, 4]) * (1 + 1e-9) + 1e-9  # a grown box's x-y circle
     out, taken = [], np.zeros(len(points1), bool)
     for rows in cores:
         rows = rows[~taken[rows]]
         if len(rows) < config.min_points:
             continue
-        inside = points_in_boxes(points1[rows], grown)
+        pts = points1[rows]
+        # Only the boxes whose circle meets the rows' x-y bounds can hold one of them.
+        lo, hi = pts[:, :2].min(axis=0), pts[:, :2].max(axis=0)
+        gap = np.maximum(0.0, np.maximum(lo - grown[:, :2], grown[:, :2] - hi))
+        near_boxes = np.flatnonzero(np.hypot(gap[:, 0], gap[:, 1]) <= reach)
+        if len(near_boxes) == 0:
+            continue
+        inside = points_in_boxes(pts, grown[near_boxes])
+        inside = np.where(inside >= 0, near_boxes[inside], -1)
         for k in np.unique(inside[inside >= 0]):
             near = rows[inside == k]
             if len(near) < config.min_points:
