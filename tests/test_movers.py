@@ -25,7 +25,7 @@ from sfl_core.labeller.movers import (
     _slide,
     _Views,
 )
-from sfl_core.ops import NNIndex
+from sfl_core.ops import NNIndex, points_in_boxes
 
 
 def _without_movers(cfg):
@@ -221,8 +221,9 @@ def test_object_rows_hold_every_row_the_exact_pieces_join():
 
     rect = np.array([10.0, 0.0, 0.85, 4.0, 2.0, 1.3, 0.0])
     far = np.array([15.5, 0.0, 0.85, 1.0, 2.0, 1.3, 0.0])  # queried together, each its own pieces
+    cores = [movable[points_in_boxes(pts[movable], r[None]) == 0] for r in (rect, far)]
     got, got_far = _object_rows(pts, movable, PointTree(pts[movable]), _GroundHeight(pts, is_ground),
-                                [rect, far], cfg)
+                                [rect, far], cores, cfg)
     assert set(got_far) == set(range(1100, 1300))
     labels = _exact_pieces(pts[movable], cfg.segment_eps)
     inside = np.abs(pts[movable, 0] - 10.0) < 2.0

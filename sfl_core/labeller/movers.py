@@ -186,8 +186,9 @@ def find_movers(
             taken_rows[j] = np.union1d(taken_rows[j], rows)
             boxes[j] = grown_box(boxes[j], points1[rows])
 
-    for g, rows in zip(np.flatnonzero(passed), _object_rows(points1, movable, tree, ground,
-                                                            [rects[g] for g in np.flatnonzero(passed)], config)):
+    on = np.flatnonzero(passed)
+    for g, rows in zip(on, _object_rows(points1, movable, tree, ground, [rects[g] for g in on],
+                                        [cores[g] for g in on], config)):
         rows = rows[~claimed[rows]]
         join_found([rows])
         rows = rows[~claimed[rows]]
@@ -341,7 +342,6 @@ class _GroundHeight:
         self.tree = cKDTree(g[:, :2]) if len(g) >= k else None
         finite = np.isfinite(points[:, 2])
         self.lowest = float(points[finite, 2].min()) if finite.any() else 0.0
-
         self.known = np.full(len(points), np.nan)  # each row's height, once asked for
 
     def __call__(self, rows: np.ndarray) -> np.ndarray:
@@ -355,12 +355,13 @@ class _GroundHeight:
         return self.known[rows]
 
 
-def _object_rows(points1, movable, tree, ground, rects, config, reach: float = 2.5) -> list[np.ndarray]:
+def _object_rows(points1, movable, tree, ground, rects, cores, config, reach: float = 2.5) -> list[np.ndarray]:
     """Each candidate's full-resolution rows, sorted: the movable rows near its rectangle (one of
     ``rects``, a (K,7) array, grown by ``reach``), below the top of ``max_size`` above the
     ground, in the connected pieces (``segment_eps`` apart at most) that touch the rectangle
-    itself. One box query and one ground lookup serve every candidate; the pieces are each
-    candidate's own, within its grown rectangle."""
+    itself (its ``cores``: the movable rows inside it, one array per candidate). One box query
+    and one ground lookup serve every candidate; the pieces are each candidate's own, within
+    its grown rectangle."""
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -374,12 +375,6 @@ def _object_rows(points1, movable, tree, ground, rects, config, reach: float = 2
     used, inv = np.unique(q, return_inverse=True)
     low = (ground(movable[used]) < config.max_size[2])[inv.reshape(-1)]
     b, near = b[low], movable[q[low]]
-    # Whether each row lies in its own candidate's rectangle (the box test of ``points_in_boxes``).
-    d = points1[near].astype(np.float64) - rects[b, :3]
-    c, s = np.cos(rects[b, 6]), np.sin(rects[b, 6])
-    half = 0.5 * rects[b, 3:6]
-    inside = (np.abs(c * d[:, 0] + s * d[:, 1]) <= half[:, 0]) & (np.abs(-s * d[:, 0] + c * d[:, 1]) <= half[:, 1]) \
-        & (np.abs(d[:, 2]) <= half[:, 2])
     # Rows a few cm apart join anyway: connect one row per small voxel (a car beside the sensor
     # has 20k rows and millions of pairs within ``segment_eps``), then give each row its voxel's
     # piece. Voxels join within ``segment_eps`` plus a voxel's diagonal, so that every pair of
@@ -393,20 +388,17 @@ def _object_rows(points1, movable, tree, ground, rects, config, reach: float = 2
     for k in range(len(rects)):
         at = slice(cuts[k], cuts[k + 1])
         rows, key = near[at], keys[at]
-        if not inside[at].any():
+        inside = np.isin(rows, cores[k])
+        if not inside.any():
             out.append(rows[:0])
             continue
-        key = key - key.min(axis=0)
-        span = key.max(axis=0) + 1
-        flat, voxel = np.unique((key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2], return_inverse=True)
-        voxel = voxel.reshape(-1)
-        zy, x = np.divmod(flat, span[2])
-        centres = (np.column_stack([zy // span[1], zy % span[1], x]) + 0.5) * cell
+        _, first, voxel = np.unique(_voxel_ids(key), return_index=True, return_inverse=True)
+        centres = (key[first] + 0.5) * cell  # within half a diagonal of each of the voxel's rows
         pairs = cKDTree(centres).query_pairs(radius, output_type="ndarray")
-        graph = csr_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(len(flat), len(flat)))
+        graph = csr_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(len(first), len(first)))
         _, labels = connected_components(graph, directed=False)
-        labels = labels[voxel]
-        out.append(rows[np.isin(labels, labels[inside[at]])])
+        labels = labels[voxel.reshape(-1)]
+        out.append(rows[np.isin(labels, labels[inside])])
     return out
 
 
@@ -456,11 +448,16 @@ def _voxel_rows(points: np.ndarray, rows: np.ndarray, cell: float) -> np.ndarray
     """One row of ``rows`` per ``cell``-sized voxel of ``points`` (the first in row order), sorted."""
     if len(rows) == 0:
         return rows
-    key = np.floor(points[rows] / cell).astype(np.int64)
-    key -= key.min(axis=0)
-    span = key.max(axis=0) + 1
-    _, first = np.unique((key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2], return_index=True)
+    _, first = np.unique(_voxel_ids(np.floor(points[rows] / cell).astype(np.int64)), return_index=True)
     return np.sort(rows[first])
+
+
+def _voxel_ids(key: np.ndarray) -> np.ndarray:
+    """One int64 per row of integer voxel coordinates ``key (P,3)`` (P >= 1), equal exactly when
+    the rows' voxels are."""
+    key = key - key.min(axis=0)
+    span = key.max(axis=0) + 1
+    return (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
 
 
 def _dense_candidates(points1, free, ground, points2, ego_T, rects, config, sensor) -> list[np.ndarray]:
