@@ -6,6 +6,7 @@
          -> optimise                            labeller.optimize.optimize_motion
          -> keep boxes, assign every row        labeller.keep.keep_boxes
          -> movers the boxes missed             labeller.movers.find_movers
+         -> moving boxes by capture time        labeller.capture.refit_with_capture_time
          -> polish ego on static rows           labeller.ego.polish_ego
          -> boxes' vertical rise, rigid flow    labeller.flow
          -> MotionFit
@@ -31,6 +32,7 @@ import numpy as np
 
 from .frames import apply_transform
 from .labeller.anchors import grid_anchors, residual_seeds, segments
+from .labeller.capture import refit_with_capture_time
 from .labeller.config import LabellerConfig, resolve_labeller_config
 from .labeller.distance import hidden_from_sensor, plane_residual, vertical_fov
 from .labeller.ego import ego_disagreement, estimate_ego, off_plane_part, polish_ego
@@ -231,6 +233,11 @@ def estimate(
     timings["movers"] = time.perf_counter() - t
 
     t = time.perf_counter()
+    box_T = box_T.copy()  # refitted in place
+    capture_report = _capture_step(pair, prep, cfg, res.ego_T, tight, box_T, kept, point_box)
+    timings["capture"] = time.perf_counter() - t
+
+    t = time.perf_counter()
     ego_T = res.ego_T
     box_T = box_T.copy()  # the rises below are added in place
     polish_report: dict = {}
@@ -277,9 +284,43 @@ def estimate(
             "iterations": res.iterations,
             "alpha": res.alpha, "terms": res.terms, "ego_init": ego_report, "polish": polish_report,
             "ground_z": ground_z, "preprocess_timings": dict(prep.timings), "software": FIT_SOFTWARE,
-            "ego": ego_info,
+            "ego": ego_info, "capture": capture_report,
         },
     )
+
+
+def _capture_step(pair: ScanPair, prep: PreparedPair, cfg: LabellerConfig, ego_T: np.ndarray, boxes: np.ndarray,
+                  box_T: np.ndarray, kept: np.ndarray, point_box: np.ndarray) -> dict[str, Any]:
+    """Refit the kept moving boxes with the rows' capture times (in place in ``box_T (K,4,4)``)
+    when both scans record them; returns what was done, or why not, for ``info["capture"]``."""
+    if not cfg.capture.enabled:
+        return {"skipped": "disabled"}
+    if pair.time1 is None or pair.time2 is None:
+        return {"skipped": "the scans record no per-point capture time"}
+    if pair.timestamps is None or not pair.timestamps[1] > pair.timestamps[0]:
+        return {"skipped": "the pair has no increasing sweep timestamps"}
+    dt = float(pair.timestamps[1] - pair.timestamps[0])
+    # Each box's planar motion relative to the ego motion, about its own (grown) box's ego-moved
+    # centre: exact for the planar transforms the keep and movers steps build.
+    rel = box_T @ np.linalg.inv(ego_T)
+    c = apply_transform(ego_T, boxes[:, :3], dtype=np.float64)
+    shift = np.einsum("kij,kj->ki", rel[:, :3, :3], c) + rel[:, :3, 3] - c
+    motion = np.column_stack([np.arctan2(rel[:, 1, 0], rel[:, 0, 0]), shift[:, 0], shift[:, 1]])
+    cand = np.flatnonzero(kept & (np.hypot(motion[:, 1], motion[:, 2]) >= cfg.capture.min_motion))
+    if not len(cand):
+        return {"boxes": 0, "refitted": 0, "dt_s": dt}
+    order = np.argsort(point_box, kind="stable")
+    bounds = np.searchsorted(point_box[order], np.stack([cand, cand + 1]))
+    rows = tuple(order[a:b] for a, b in bounds.T)
+    valid2 = pair.valid2 & np.isfinite(pair.pc2).all(axis=1)
+    on2 = prep.crop2 & ~prep.ground2 & valid2
+    new, done = refit_with_capture_time(
+        pair.pc1, pair.time1, pair.pc2[on2], pair.time2[on2], ego_T, dt, boxes[cand], rows, motion[cand],
+        cfg.capture, sensor=tuple(cfg.preprocess.sensor_origin))
+    for j in np.flatnonzero(done):
+        k = cand[j]
+        box_T[k] = box_transforms(ego_T, boxes[k:k + 1], new[j:j + 1])[0]
+    return {"boxes": int(len(cand)), "refitted": int(done.sum()), "dt_s": dt}
 
 
 def _ego_mode(requested: str, pose_ego) -> tuple[str, np.ndarray | None, str | None]:

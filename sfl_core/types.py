@@ -77,6 +77,9 @@ class Scan:
     frame: coordinate convention of ``points``.
     timestamp: seconds, when the file or its sequence says (None otherwise).
     ring: (N,) int or None, laser/beam index when the file has one.
+    time: (N,) float32 or None, each row's capture time in seconds after ``timestamp`` when the
+    file records one (Argoverse 2's ``offset_ns``): a spinning lidar takes tens of milliseconds
+    per sweep, and a fast object moves during it.
     notes: human-readable remarks made while reading (e.g. how many rows were masked).
     """
 
@@ -88,6 +91,7 @@ class Scan:
     timestamp: float | None = None
     ring: np.ndarray | None = None
     notes: tuple[str, ...] = ()
+    time: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         _check_points("points", self.points)
@@ -95,6 +99,7 @@ class Scan:
         _check_vector("valid", self.valid, n, "b")
         _check_vector("intensity", self.intensity, n, "f")
         _check_vector("ring", self.ring, n, "iu")
+        _check_vector("time", self.time, n, "f")
         if self.frame not in FRAMES:
             raise ValueError(f"unknown frame {self.frame!r}")
 
@@ -132,6 +137,8 @@ class ScanPair:
     source: the files the pair came from.
     intensity1 / intensity2: optional (N,) / (M,) float32.
     timestamps: optional (t1, t2) seconds.
+    time1 / time2: optional (N,) / (M,) float32, each row's capture time in seconds after its
+    scan's timestamp (see :attr:`Scan.time`).
     instances: (N,) int32 or None, object instance id, -1 = none.
     notes: remarks made while reading.
     """
@@ -155,6 +162,8 @@ class ScanPair:
     timestamps: tuple[float, float] | None = None
     instances: np.ndarray | None = None
     notes: tuple[str, ...] = field(default=())
+    time1: np.ndarray | None = None
+    time2: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         _check_points("pc1", self.pc1)
@@ -174,6 +183,8 @@ class ScanPair:
         _check_vector("instances", self.instances, n, "iu")
         _check_vector("intensity1", self.intensity1, n, "f")
         _check_vector("intensity2", self.intensity2, m, "f")
+        _check_vector("time1", self.time1, n, "f")
+        _check_vector("time2", self.time2, m, "f")
         _check_transform("ego_T", self.ego_T)
         if self.flow_kind not in FLOW_KINDS:
             raise ValueError(f"unknown flow_kind {self.flow_kind!r}; expected one of {FLOW_KINDS}")
@@ -210,5 +221,5 @@ class ScanPair:
             pc1=scan1.points, pc2=scan2.points, valid1=scan1.valid, valid2=scan2.valid,
             frame=scan1.frame, name=name, source=tuple(p for p in (scan1.path, scan2.path) if p),
             intensity1=scan1.intensity, intensity2=scan2.intensity, timestamps=ts,
-            notes=scan1.notes + scan2.notes, **kwargs,
+            time1=scan1.time, time2=scan2.time, notes=scan1.notes + scan2.notes, **kwargs,
         )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 from pathlib import Path
 
@@ -179,12 +180,39 @@ def test_argoverse2_round_trip(tmp_path):
     assert s.intensity.dtype == np.float32
     np.testing.assert_array_equal(s.ring, ring)
     assert s.timestamp == pytest.approx(315966265.259836, abs=1e-6)
+    # offset_ns becomes each row's capture time in seconds after the timestamp.
+    assert s.time.dtype == np.float32
+    np.testing.assert_allclose(s.time, np.arange(9) * 1e-6, rtol=1e-6)
 
 
 def test_argoverse2_minimal_columns_and_odd_stem(tmp_path):
     f = write_av2(tmp_path / "sweep.feather", cloud(4, 3))
     s = load_scan(f)
-    assert s.intensity is None and s.ring is None and s.timestamp is None
+    assert s.intensity is None and s.ring is None and s.timestamp is None and s.time is None
+
+
+def test_argoverse2_missing_offsets_read_no_time_and_say_so(tmp_path):
+    import pyarrow as pa
+
+    f = write_av2(tmp_path / "315966265259836000.feather", cloud(3, 3),
+                  offset_ns=pa.array([1000, None, 3000], type=pa.int32()))
+    s = load_scan(f)
+    assert s.time is None
+    assert any("offset_ns has missing values" in n for n in s.notes)
+
+
+def test_a_pair_carries_each_scans_capture_times(tmp_path):
+    import pyarrow as pa
+
+    from sfl_core.types import ScanPair
+
+    f1 = write_av2(tmp_path / "315966265259836000.feather", cloud(4, 3), offset_ns=pa.array([0, 10, 20, 30], pa.int32()))
+    f2 = write_av2(tmp_path / "315966265360032000.feather", cloud(5, 4), offset_ns=pa.array([5, 6, 7, 8, 9], pa.int32()))
+    pair = ScanPair.from_scans(load_scan(f1), load_scan(f2))
+    np.testing.assert_allclose(pair.time1, [0, 1e-8, 2e-8, 3e-8], rtol=1e-6)
+    assert pair.time2.shape == (5,)
+    with pytest.raises(ValueError, match="time1 must have shape"):
+        dataclasses.replace(pair, time1=np.zeros(3, np.float32))
 
 
 def test_argoverse2_null_coordinate_is_masked(tmp_path):
@@ -675,6 +703,7 @@ def test_real_av2_sweep(shared_data):
     assert s.timestamp == pytest.approx(315966265.259836, abs=1e-6)
     assert s.ring.min() == 0 and s.ring.max() == 63  # two 32-beam sensors
     assert s.intensity.max() <= 255
+    assert 0.0 <= s.time.min() and s.time.max() < 0.11  # one 10 Hz sweep
 
 
 @pytest.mark.realdata

@@ -29,7 +29,9 @@ def read_av2_feather(path: str | os.PathLike) -> Scan:
 
     Returns points (N,3) float32 (ego frame, z up), intensity (N,) float32 0-255 when the column
     exists, ring (N,) int32 from ``laser_number`` when it exists, and the timestamp in seconds from
-    the file stem. ``offset_ns`` is not kept (a Scan has no per-point time). Raises
+    the file stem, and each row's capture time ``time`` (N,) float32 in seconds after it from
+``offset_ns`` when that column exists (the labeller uses it to undo the smear of fast objects
+across the two lidars' spins; see :mod:`sfl_core.labeller.capture`). Raises
     ``FileNotFoundError`` when missing and :class:`ScanFormatError` when the file is not an Arrow
     table, lacks any of x, y, z, has non-numeric coordinate columns or has no rows.
     """
@@ -66,6 +68,12 @@ def read_av2_feather(path: str | os.PathLike) -> Scan:
             notes.append("laser_number has missing values, so no ring index was read")
         else:
             ring = table.column("laser_number").to_numpy()
+    time = None
+    if "offset_ns" in names and numeric("offset_ns"):
+        if table.column("offset_ns").null_count:
+            notes.append("offset_ns has missing values, so no per-point time was read")
+        else:
+            time = table.column("offset_ns").cast(pa.float64()).to_numpy() * 1e-9
     return scan_from_arrays(
-        p, xyz, intensity=intensity, ring=ring, timestamp=av2_timestamp(p.stem), notes=notes
+        p, xyz, intensity=intensity, ring=ring, timestamp=av2_timestamp(p.stem), time=time, notes=notes
     )

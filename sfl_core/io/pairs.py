@@ -246,7 +246,8 @@ def _load_av2_log(root: Path) -> ScanPair:
         ground2=cols["is_ground_1"].astype(bool) if "is_ground_1" in cols and len(cols["is_ground_1"]) == scan2.n_points else None,
         ego_T=ego_T, flow_kind="gt", frame="lidar", name=f"{root.name[:8]}_{f1.stem}",
         source=(str(f1), str(f2), str(label_file)), intensity1=scan1.intensity, intensity2=scan2.intensity,
-        timestamps=(int(f1.stem) * 1e-9, int(f2.stem) * 1e-9), notes=tuple(notes),
+        timestamps=(int(f1.stem) * 1e-9, int(f2.stem) * 1e-9), time1=scan1.time, time2=scan2.time,
+        notes=tuple(notes),
     )
 
 

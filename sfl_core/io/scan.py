@@ -127,6 +127,7 @@ def scan_from_arrays(
     intensity: np.ndarray | None = None,
     ring: np.ndarray | None = None,
     timestamp: float | None = None,
+    time: np.ndarray | None = None,
     notes: Sequence[str] = (),
 ) -> Scan:
     """Build a lidar-frame :class:`Scan` from decoded columns, applying the shared row policy.
@@ -136,10 +137,12 @@ def scan_from_arrays(
     intensity: (N,) real numbers or None; cast to float32.
     ring: (N,) integer-valued numbers or None; cast to int32.
     timestamp: seconds or None.
+    time: (N,) real numbers or None, each row's capture time (s after ``timestamp``); cast to float32.
     notes: remarks from the reader; a note on masked non-finite rows is appended here.
 
     Raises :class:`ScanFormatError` when there are no rows, when every row is non-finite, when a
-    column's length differs from ``N``, or when ``ring`` holds non-integer values.
+    column's length differs from ``N``, when ``ring`` holds non-integer values, or when ``time``
+    is not finite on a finite row.
     """
     xyz = np.asarray(xyz)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
@@ -171,9 +174,17 @@ def scan_from_arrays(
         intensity = np.ascontiguousarray(intensity, dtype=np.float32)
     if ring is not None:
         ring = _ring_to_int(path, np.asarray(ring), n)
+    if time is not None:
+        time = np.asarray(time)
+        if time.shape != (n,):
+            raise ScanFormatError(path, f"the per-point time has shape {time.shape}, expected ({n},)")
+        time = np.ascontiguousarray(time, dtype=np.float32)
+        bad = int(np.count_nonzero(valid & ~np.isfinite(time)))
+        if bad:
+            raise ScanFormatError(path, f"the per-point time is missing or not finite on {bad} rows")
     return Scan(
         points=points, valid=valid, intensity=intensity, path=str(path), frame="lidar",
-        timestamp=timestamp, ring=ring, notes=tuple(notes),
+        timestamp=timestamp, ring=ring, notes=tuple(notes), time=time,
     )
 
 

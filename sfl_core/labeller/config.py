@@ -301,6 +301,44 @@ class KeepConfig:
 
 
 @dataclass(frozen=True)
+class CaptureConfig:
+    """The moving boxes' motion refitted with each row's capture time, when both scans record one
+    (:mod:`sfl_core.labeller.capture`): a spinning lidar takes tens of milliseconds per sweep,
+    and Argoverse 2's two lidars see the same car about 50 ms apart, so a car at 10 m/s shows two
+    copies half a metre apart in each scan."""
+
+    enabled: bool = True
+    """Run the step (it is skipped, and the fit says so, when either scan lacks per-point times)."""
+    min_motion: float = 0.2
+    """Only boxes whose motion moves their centre at least this far (m per scan, 2 m/s at 10 Hz)
+    relative to the ego motion: a slower object smears by a few centimetres, less than a
+    pedestrian's limbs or a creeping car's registration noise (measured on the Argoverse 2 pair:
+    0.05 refits a pedestrian and a slow car and scores them worse, PED 0.321 -> 0.334)."""
+    min_rows: int = 10
+    """A box needs at least this many rows, and as many target rows around it."""
+    reach: float = 1.0
+    """Target rows within the moved box's half-diagonal plus this (m) take part."""
+    rounds: int = 3
+    """Rounds of undoing the smear with the current motion and registering again."""
+    distances: tuple[float, ...] = (0.3, 0.15)
+    """Correspondence distances (m) of each round's planar ICP stages, coarse to fine."""
+    iterations: int = 8
+    """At most this many Gauss-Newton steps per stage (each round starts from the last one's
+    motion, so few are needed)."""
+    yaw_length: float = 2.5
+    """Boxes longer than this (m) refit their yaw too; shorter ones only their x-y shift."""
+    tau: float = 0.2
+    """Truncation (m) of the point-to-point distance that decides whether the refit is kept."""
+    slack: float = 0.03
+    """The refit may change the motion by at most what the smear can explain, the object's speed
+    times its rows' spread of capture times, plus this (m)."""
+
+    def __post_init__(self) -> None:
+        if self.rounds < 1 or not self.distances or min(self.distances) <= 0:
+            raise ValueError("capture: rounds must be at least 1 and distances positive")
+
+
+@dataclass(frozen=True)
 class PolishConfig:
     """Final ego refinement on the rows the fit calls static (point-to-plane ICP, Tukey kernel)."""
 
@@ -500,6 +538,8 @@ class LabellerConfig:
     """Final ego refinement on static rows."""
     movers: MoversConfig = field(default_factory=MoversConfig)
     """The full-resolution pass for the movers the optimisation left."""
+    capture: CaptureConfig = field(default_factory=CaptureConfig)
+    """The moving boxes refitted with each row's capture time, when the scans have one."""
     ego_mode: EgoMode = "poses-init"
     """Where the ego motion comes from when the pair has a pose ego motion (from the scans'
     poses, or a pair file's ``ego_T``; ``pose_ego`` of :func:`sfl_core.pipeline.estimate`):
@@ -540,6 +580,7 @@ class LabellerConfig:
             "keep": build(KeepConfig, d.pop("keep", {})),
             "polish": build(PolishConfig, d.pop("polish", {})),
             "movers": build(MoversConfig, d.pop("movers", {})),
+            "capture": build(CaptureConfig, d.pop("capture", {})),
         }
         seeds = d.pop("seeds", True)
         ego_mode = d.pop("ego_mode", LabellerConfig.ego_mode)
