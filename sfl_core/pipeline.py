@@ -38,7 +38,7 @@ from .labeller.distance import hidden_from_sensor, plane_residual, vertical_fov
 from .labeller.ego import ego_disagreement, estimate_ego, off_plane_part, polish_ego
 from .labeller.fit import MotionFit
 from .labeller.flow import box_transforms, ground_rises, rigid_flow, vertical_offsets
-from .labeller.keep import assign_points, keep_boxes
+from .labeller.keep import keep_boxes, lowest_rows
 from .labeller.movers import find_movers
 from .labeller.optimize import optimize_motion
 from .ops.boxes import bev_iou, grown_box
@@ -218,11 +218,9 @@ def estimate(
         if found.n:
             for j, rows in enumerate(found.rows):
                 point_box[rows] = len(tight) + j
-            # A mover's lowest rows (bumpers, tyres, feet) that the ground fit took move with it,
-            # as a kept box's do.
-            low = assign_points(pair.pc1, finite & ground1 & (point_box < 0), ground1, found.boxes,
-                                np.ones(found.n, bool), margin=cfg.keep.assign_margin,
-                                ground_reach=cfg.keep.ground_reach)
+            # A mover's lowest rows (bumpers, tyres, feet) move with it, as a kept box's do.
+            low = lowest_rows(pair.pc1, finite & (point_box < 0), ground1, found.boxes,
+                              margin=cfg.keep.assign_margin, reach=cfg.keep.ground_reach)
             point_box[low >= 0] = len(tight) + low[low >= 0]
             tight = np.concatenate([tight, found.boxes])
             kept = np.concatenate([kept, np.ones(found.n, bool)])

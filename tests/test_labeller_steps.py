@@ -13,7 +13,7 @@ from sfl_core.labeller.config import KeepConfig
 from sfl_core.labeller.distance import plane_residual
 from sfl_core.labeller.ego import off_plane_part
 from sfl_core.labeller.flow import ground_rises, vertical_offsets
-from sfl_core.labeller.keep import _faces_across, assign_points, complete_boxes
+from sfl_core.labeller.keep import _faces_across, assign_points, complete_boxes, lowest_rows
 from sfl_core.ops import NNIndex, make_transform, so3_exp, yaw_rotation
 from sfl_core.preprocess import estimate_normals
 
@@ -347,3 +347,24 @@ def test_observability_margin_reaches_a_face_just_outside_the_box():
     np.testing.assert_array_equal(observed_motion(face, normals, box, box_T, np.eye(4), cost, **kw), [[0.0, 0.0]])
     seen = observed_motion(face, normals, box, box_T, np.eye(4), cost, margin=0.3, **kw)
     np.testing.assert_allclose(seen, [[1.0, 0.0]], atol=1e-6)
+
+
+def test_lowest_rows_take_a_pedestrians_feet_under_its_box_and_nothing_beside_it():
+    # A pedestrian's box fitted to its rows above a 0.15 m cut: bottom at 0.15 m over a ground at 0.
+    box = np.array([[5.0, 2.0, 0.95, 0.6, 0.5, 1.6, 0.0]])
+    pts = np.array([
+        [5.0, 2.0, 0.05],   # a foot the ground fit left: joins
+        [5.1, 1.9, 0.10],   # another, not ground either: joins
+        [5.0, 2.1, 0.02],   # a foot the ground fit took: joins
+        [5.0, 2.0, -0.30],  # 0.45 m under the box, beyond the 0.3 m reach: stays
+        [6.5, 2.0, 0.05],   # low, but 1.5 m beside the box: stays
+        [5.0, 2.0, 0.05],   # under the box but already another box's: stays
+        [5.0, 2.0, 0.90],   # inside the box, not ground: the movers pass left it out on purpose
+    ], dtype=np.float32)
+    ground = np.array([False, False, True, True, False, False, False])
+    free = np.array([True, True, True, True, True, False, True])
+    got = lowest_rows(pts, free, ground, box, margin=0.1, reach=0.3)
+    assert got.tolist() == [0, 0, 0, -1, -1, -1, -1]
+    # The ground-only rule alone (what the pipeline had before) leaves the non-ground feet behind.
+    before = assign_points(pts, free & ground, ground, box, np.ones(1, bool), margin=0.1, ground_reach=0.3)
+    assert before.tolist() == [-1, -1, 0, -1, -1, -1, -1]

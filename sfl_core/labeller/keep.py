@@ -487,3 +487,26 @@ def assign_points(
     hit = local >= 0
     out[rows[hit]] = kidx[local[hit]]
     return out
+
+
+def lowest_rows(points: np.ndarray, free: np.ndarray, ground: np.ndarray, boxes: np.ndarray, *,
+                margin: float, reach: float) -> np.ndarray:
+    """Index of the box whose lowest rows each row is, ``(N,)`` int64 in [-1, K) (-1: none).
+
+    A box fitted to an object's rows above a height cut (the movers pass takes rows at least
+    ``min_height`` above the local ground) leaves out its lowest part: tyres, bumpers and feet,
+    some of which the ground fit took and some it did not. Both kinds join the box when they lie
+    within ``reach`` (m) below its bottom, inside its footprint grown by ``margin``; ground rows
+    also join inside the box itself (the :func:`assign_points` rule).
+
+    points: (N,3) sensor frame. free: (N,) bool the rows that may join (finite, no box's yet).
+    ground: (N,) bool the ground fit's rows. boxes: (K,7) source frame.
+    """
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    everyone = np.ones(len(boxes), bool)
+    out = assign_points(points, free & ground, ground, boxes, everyone, margin=margin, ground_reach=reach)
+    under = boxes.copy()
+    under[:, 2] -= (boxes[:, 5] + reach) / 2
+    under[:, 5] = reach
+    feet = assign_points(points, free & ~ground, ground, under, everyone, margin=margin)
+    return np.where(out >= 0, out, feet)
