@@ -21,6 +21,7 @@ def edit_pair(store: Store, pair_id: int, *, base_fit_id: int, ops: list[dict], 
     edited since: optimistic concurrency on the revision); ``ValueError`` for a bad operation,
     before anything is recorded.
     """
+    from sfl_core.labeller.capture import capture_times
     from sfl_core.labeller.edit import edit_fit
     from sfl_core.quality import label_quality
 
@@ -35,7 +36,7 @@ def edit_pair(store: Store, pair_id: int, *, base_fit_id: int, ops: list[dict], 
     fit, ground1 = read_fit_files(store.project_file(base["path"]),
                                   store.project_file(base["ground_path"]) if base["ground_path"] else None,
                                   n_rows=len(pair.pc1), what=f"fit {base_fit_id} of pair {pair_id}")
-    edited = edit_fit(fit, pair.pc1, ops, target=pair.pc2)  # ValueError for a bad operation: nothing recorded yet
+    edited = edit_fit(fit, pair.pc1, ops, target=pair.pc2, capture=capture_times(pair))  # ValueError for a bad operation: nothing recorded yet
     new = store.fits.begin(pair_id, job_id=None, preset=base["preset"], origin="edited", author=author,
                            edit_log=[dict(op) for op in ops], base_fit_id=base_fit_id)  # 409 when no longer current
     try:

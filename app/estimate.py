@@ -101,7 +101,7 @@ def run_estimate(*, source, target, pair, out, preset, frame, points, iters, see
     save_fit(out, fit)
     line = (f"{out}: {elapsed:.2f} s, {len(p.pc1)} source rows, {fit.n_kept} of {len(fit.boxes)} boxes kept, "
             f"{int(fit.dynamic.sum())} dynamic rows, final loss {fit.final_loss:.4f}, preset {preset}"
-            + _ego_words(fit.info.get("ego")))
+            + _ego_words(fit.info.get("ego")) + _capture_words(fit.info.get("capture")))
     return line if metrics is None else line + "\n" + metrics_line(metrics, p.flow_kind)
 
 
@@ -113,6 +113,13 @@ def _ego_words(ego: dict | None) -> str:
     if ego.get("dt_m") is not None:
         words += f" ({ego['dt_m']:.3f} m, {ego['drot_deg']:.2f} deg from the poses)"
     return words
+
+
+def _capture_words(capture: dict | None) -> str:
+    """``, 3 of 4 fast boxes refitted with the capture times``: what the capture step did, when it ran."""
+    if not capture or not capture.get("boxes"):
+        return ""
+    return f", {capture['refitted']} of {capture['boxes']} fast boxes refitted with the capture times"
 
 
 def metrics_line(m: dict, flow_kind: str) -> str:

@@ -32,7 +32,7 @@ import numpy as np
 
 from .frames import apply_transform
 from .labeller.anchors import grid_anchors, residual_seeds, segments
-from .labeller.capture import refit_with_capture_time
+from .labeller.capture import capture_times, refit_with_capture_time
 from .labeller.config import LabellerConfig, resolve_labeller_config
 from .labeller.distance import hidden_from_sensor, plane_residual, vertical_fov
 from .labeller.ego import ego_disagreement, estimate_ego, off_plane_part, polish_ego
@@ -293,11 +293,11 @@ def _capture_step(pair: ScanPair, prep: PreparedPair, cfg: LabellerConfig, ego_T
     when both scans record them; returns what was done, or why not, for ``info["capture"]``."""
     if not cfg.capture.enabled:
         return {"skipped": "disabled"}
-    if pair.time1 is None or pair.time2 is None:
-        return {"skipped": "the scans record no per-point capture time"}
-    if pair.timestamps is None or not pair.timestamps[1] > pair.timestamps[0]:
-        return {"skipped": "the pair has no increasing sweep timestamps"}
-    dt = float(pair.timestamps[1] - pair.timestamps[0])
+    times = capture_times(pair)
+    if times is None:
+        return {"skipped": "the scans record no per-point capture time" if pair.time1 is None or pair.time2 is None
+                else "the pair has no increasing sweep timestamps"}
+    time1, time2, dt = times
     # Each box's planar motion relative to the ego motion, about its own (grown) box's ego-moved
     # centre: exact for the planar transforms the keep and movers steps build.
     rel = box_T @ np.linalg.inv(ego_T)
@@ -313,7 +313,7 @@ def _capture_step(pair: ScanPair, prep: PreparedPair, cfg: LabellerConfig, ego_T
     valid2 = pair.valid2 & np.isfinite(pair.pc2).all(axis=1)
     on2 = prep.crop2 & ~prep.ground2 & valid2
     new, done = refit_with_capture_time(
-        pair.pc1, pair.time1, pair.pc2[on2], pair.time2[on2], ego_T, dt, boxes[cand], rows, motion[cand],
+        pair.pc1, time1, pair.pc2[on2], time2[on2], ego_T, dt, boxes[cand], rows, motion[cand],
         cfg.capture, sensor=tuple(cfg.preprocess.sensor_origin))
     for j in np.flatnonzero(done):
         k = cand[j]

@@ -278,3 +278,11 @@ def test_numbers_beyond_range_and_bad_options_end_in_one_line_and_json(tmp_path)
     res = sfl("init", "nl\n")
     assert res.returncode == 2 and "invalid project name" in res.stderr and not (ROOT / "nl\n").exists()
     assert sfl("nosuch").returncode == 2 and sfl("--help").returncode == 0
+
+
+def test_estimate_says_what_the_capture_step_did():
+    from app.estimate import _capture_words
+
+    assert _capture_words({"boxes": 4, "refitted": 3, "dt_s": 0.1}) == ", 3 of 4 fast boxes refitted with the capture times"
+    assert _capture_words({"skipped": "the scans record no per-point capture time"}) == ""
+    assert _capture_words({"boxes": 0, "refitted": 0, "dt_s": 0.1}) == ""

@@ -148,3 +148,20 @@ def test_the_pipeline_uses_capture_times_when_the_scans_have_them():
     assert info["dt_s"] == pytest.approx(pair.timestamps[1] - pair.timestamps[0])
     assert info["boxes"] >= 1 and 0 <= info["refitted"] <= info["boxes"]
     assert "capture" in fit.timings and np.isfinite(fit.flow[pair.valid1]).all()
+
+
+def test_a_reviewers_fit_motion_uses_the_capture_times_too():
+    from types import SimpleNamespace
+
+    from sfl_core.labeller.edit import _fit_motion
+    from sfl_core.labeller.flow import box_motion, box_transforms
+
+    points1, t1, points2, t2, _ = _smeared_pair()
+    fit = SimpleNamespace(ego_T=EGO)
+    boxes, rows = BOX[None], np.ones(len(points1), bool)
+    start = box_transforms(EGO, boxes, TRUE[None] + [0.0, 0.1, -0.1])
+    errors = {}
+    for name, capture in (("plain", None), ("timed", (t1, t2, DT))):
+        T = _fit_motion(fit, boxes, points1, rows, 0, start, points2, capture)
+        errors[name] = np.hypot(*(box_motion(EGO, BOX, T) - TRUE)[1:])
+    assert errors["plain"] > 0.05 and errors["timed"] < 0.01

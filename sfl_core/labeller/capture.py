@@ -30,7 +30,17 @@ from ..ops.robust import tukey_weights
 from ..preprocess.normals import estimate_normals
 from .config import CaptureConfig
 
-__all__ = ["refit_with_capture_time", "undo_smear"]
+__all__ = ["capture_times", "refit_with_capture_time", "smear_cost", "undo_smear"]
+
+
+def capture_times(pair) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """``(time1 (N,), time2 (M,), dt)`` of a :class:`~sfl_core.types.ScanPair`: each row's capture
+    time in both scans and the seconds between the sweeps' timestamps; None unless both scans
+    record per-point times and the timestamps increase."""
+    ts = pair.timestamps
+    if pair.time1 is None or pair.time2 is None or ts is None or not ts[1] > ts[0]:
+        return None
+    return pair.time1, pair.time2, float(ts[1] - ts[0])
 
 
 def undo_smear(points: np.ndarray, time: np.ndarray, dt: float, centre: np.ndarray, motion: np.ndarray,
@@ -65,6 +75,17 @@ def _cost(src, t1, tgt, t2, dt, centre, motion, tau) -> float:
     moved = apply_planar_motion(undo_smear(src, t1, dt, centre, motion), centre, motion)
     d, _ = cKDTree(undo_smear(tgt, t2, dt, centre, motion, target=True)).query(moved, distance_upper_bound=tau)
     return float(np.minimum(d, tau).mean())
+
+
+def smear_cost(points1, time1, points2, time2, ego_T, dt, box, rows, motion, *, tau: float = 0.2) -> float:
+    """How well box ``box (7,)`` with rows ``points1[rows]`` fits ``points2`` under ``motion
+    [yaw, tx, ty]`` (about its ego-moved centre) with both sides' smear undone: the mean distance
+    in metres, truncated at ``tau`` (the refit's acceptance test; arguments as in
+    :func:`refit_with_capture_time`)."""
+    c = apply_transform(ego_T, np.asarray(box, dtype=np.float64)[None, :3], dtype=np.float64)[0]
+    src = apply_transform(ego_T, points1[rows], dtype=np.float64)
+    return _cost(src, np.asarray(time1, dtype=np.float64)[rows], np.asarray(points2, dtype=np.float64),
+                 np.asarray(time2, dtype=np.float64), dt, c, np.asarray(motion, dtype=np.float64), tau)
 
 
 def timed_planar_icp(src, t1, tgt, t2, dt, *, centre, init, distances, iterations, fit_yaw, sensor,

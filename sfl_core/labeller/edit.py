@@ -94,22 +94,26 @@ def _ground_height(pts: np.ndarray, ground: np.ndarray, finite: np.ndarray, x: f
     return float(np.percentile(pts[near, 2], 5)) if np.count_nonzero(near) >= 3 else 0.0
 
 
-def _fit_motion(fit, boxes, pts, rows, k, box_T, target, reach: float = 3.0) -> np.ndarray:
+def _fit_motion(fit, boxes, pts, rows, k, box_T, target, capture=None, reach: float = 3.0) -> np.ndarray:
     """Re-fit box ``k``'s planar motion to ``target (M,3)`` from its rows ``pts[rows]``: the
     movers pass's registration (from the current motion, no motion and a coarse grid, robust
-    point-to-plane ICP, the slide along the long side), the box held."""
+    point-to-plane ICP, the slide along the long side), the box held; then, with ``capture``
+    (``(time1, time2, dt)`` of :func:`~sfl_core.labeller.capture.capture_times`), refitted with
+    the rows' capture times as the labeller's capture step does."""
     from ..frames import apply_transform
     from ..ops.knn import NNIndex
     from ..preprocess.normals import estimate_normals
-    from .config import MoversConfig
+    from .capture import refit_with_capture_time, smear_cost
+    from .config import CaptureConfig, MoversConfig
     from .movers import _register
 
     box = boxes[k].astype(np.float64)
     centre = apply_transform(fit.ego_T, box[None, :3], dtype=np.float64)[0]
     tgt = np.asarray(target, dtype=np.float64)
-    tgt = tgt[np.isfinite(tgt).all(axis=1)]
-    near = tgt[(np.hypot(tgt[:, 0] - centre[0], tgt[:, 1] - centre[1]) < 0.5 * np.hypot(box[3], box[4]) + reach)
-               & (tgt[:, 2] > centre[2] - 0.5 * box[5] + 0.15)]  # not the road under it
+    on = np.isfinite(tgt).all(axis=1)
+    on[on] = ((np.hypot(tgt[on, 0] - centre[0], tgt[on, 1] - centre[1]) < 0.5 * np.hypot(box[3], box[4]) + reach)
+              & (tgt[on, 2] > centre[2] - 0.5 * box[5] + 0.15))  # not the road under it
+    near = tgt[on]
     if len(near) < 10 or int(np.count_nonzero(rows)) < 3:
         raise ValueError(f"box {k} has too few rows or target rows near it to fit a motion")
     index = NNIndex(near)
@@ -122,14 +126,26 @@ def _fit_motion(fit, boxes, pts, rows, k, box_T, target, reach: float = 3.0) -> 
     if reg is None:  # the ego motion explains the rows already: keep what the reviewer set
         return box_T[k]
     best = reg.best
+    if capture is not None:
+        # From the registration's motion and from the box's current one (the labeller's own
+        # refit, or the reviewer's): the smear can send the registration into another basin.
+        time1, time2, dt = capture
+        t2, idx, cfg = np.asarray(time2)[on], np.flatnonzero(rows), CaptureConfig()
+        tries = [refit_with_capture_time(pts, time1, near, t2, fit.ego_T, dt, box[None], (idx,), m[None], cfg)[0][0]
+                 for m in (best, current)]
+        best = min(tries, key=lambda m: smear_cost(pts, time1, near, t2, fit.ego_T, dt, box, idx, m, tau=cfg.tau))
     return box_transforms(fit.ego_T, boxes[k:k + 1], best[None])[0]
 
 
-def edit_fit(fit: MotionFit, points: np.ndarray, ops: list[dict], *, target: np.ndarray | None = None) -> MotionFit:
+def edit_fit(fit: MotionFit, points: np.ndarray, ops: list[dict], *, target: np.ndarray | None = None,
+             capture: tuple[np.ndarray, np.ndarray, float] | None = None) -> MotionFit:
     """``fit`` with the operations ``ops`` (module docstring) applied, flow recomputed.
 
     points: (N,3) the source scan (every row, its sensor frame), as the fit was made on. target:
-    (M,3) the target scan (its sensor frame), needed by ``fit_motion`` only.
+    (M,3) the target scan (its sensor frame), needed by ``fit_motion`` only. capture: the pair's
+    ``(time1 (N,), time2 (M,), dt)`` when its scans record each row's capture time
+    (:func:`~sfl_core.labeller.capture.capture_times`): ``fit_motion`` then refits a fast box
+    with them, as the labeller does.
     ``ValueError`` naming the operation when one is unknown or out of range; ``fit`` is not changed.
     """
     pts = np.asarray(points)
@@ -202,7 +218,7 @@ def edit_fit(fit: MotionFit, points: np.ndarray, ops: list[dict], *, target: np.
                 raise ValueError(f"edit {op!r} needs the target scan")
             if not kept[k]:
                 move_rows(k)
-            box_T[k] = _fit_motion(fit, boxes, pts, point_box == k, k, box_T, target)
+            box_T[k] = _fit_motion(fit, boxes, pts, point_box == k, k, box_T, target, capture)
         elif op["op"] == "refit_around":
             from .refit import refit_region
 

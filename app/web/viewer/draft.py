@@ -21,12 +21,14 @@ class Draft:
     """Operations on fit ``base_fit_id`` of a pair (``base``: that fit) with undo / redo.
 
     pc1 / pc2: the pair's source and target scans (the edits' ``points`` and ``target``);
-    tracker: the pair's :class:`~sfl_core.quality.QualityTracker`.
+    tracker: the pair's :class:`~sfl_core.quality.QualityTracker`; capture: the pair's per-row
+    capture times ``(time1, time2, dt)`` or None (the edits' ``capture``).
     """
 
-    def __init__(self, base: Any, base_fit_id: int, pc1: np.ndarray, pc2: np.ndarray, tracker: Any) -> None:
+    def __init__(self, base: Any, base_fit_id: int, pc1: np.ndarray, pc2: np.ndarray, tracker: Any, *,
+                 capture: tuple | None = None) -> None:
         self.base, self.base_fit_id = base, int(base_fit_id)
-        self.pc1, self.pc2, self.tracker = pc1, pc2, tracker
+        self.pc1, self.pc2, self.tracker, self.capture = pc1, pc2, tracker, capture
         self._ops: list[dict] = []
         self._fits: list[Any] = []  # fit after each op (None once dropped to bound memory)
         self._undone: list[tuple[dict, Any]] = []
@@ -50,13 +52,13 @@ class Draft:
     def _replay(self, n: int) -> Any:
         from sfl_core.labeller.edit import edit_fit
 
-        return edit_fit(self.base, self.pc1, self._ops[:n], target=self.pc2) if n else self.base
+        return edit_fit(self.base, self.pc1, self._ops[:n], target=self.pc2, capture=self.capture) if n else self.base
 
     def apply(self, op: dict) -> Any:
         """Apply one operation (``ValueError`` for a bad one: nothing changes); the new fit."""
         from sfl_core.labeller.edit import edit_fit
 
-        fit = edit_fit(self.fit, self.pc1, [op], target=self.pc2)
+        fit = edit_fit(self.fit, self.pc1, [op], target=self.pc2, capture=self.capture)
         self._ops.append(dict(op))
         self._fits.append(fit)
         if len(self._fits) > KEEP_FITS:

@@ -176,6 +176,8 @@ class PairScene:
     ground1: (N,) bool fitted ground of the source, or None.
     gt_flow: (N,3) float32 ground-truth flow (frame 1 -> frame 2 positions), or None.
     dt: seconds between the two scans when the pair knows them, else None.
+    capture: the pair's per-row capture times ``(time1, time2, dt)`` when its scans record them
+    (:func:`~sfl_core.labeller.capture.capture_times`), else None: the edits refit fast boxes with them.
     tracker: a :class:`~sfl_core.quality.QualityTracker` of the pair while it is edited (the
     residual colours then reuse its distances), or None.
     """
@@ -191,6 +193,7 @@ class PairScene:
     gt_flow: np.ndarray | None = None
     dt: float | None = None
     tracker: Any = None
+    capture: Any = None
 
     @cached_property
     def motion_speed(self) -> np.ndarray | None:
@@ -235,6 +238,7 @@ def load_pair_scene(store, pair_id: int) -> PairScene:
     :class:`~app.errors.FileChanged` as the labelling step raises them;
     :class:`~app.errors.ConflictError` when the fit does not match the scan."""
     from app.pair_io import read_fit_files, read_pair
+    from sfl_core.labeller.capture import capture_times
 
     pair = read_pair(store.pairs.source(pair_id))
     row = store.pairs.get(pair_id)
@@ -249,7 +253,7 @@ def load_pair_scene(store, pair_id: int) -> PairScene:
         fit_id=row["fit_id"] if fit is not None else None,
         ground1=ground1 if ground1 is not None else pair.ground1,
         gt_flow=pair.flow if pair.has_gt else None,
-        dt=_interval(pair.timestamps),
+        dt=_interval(pair.timestamps), capture=capture_times(pair),
     )
 
 

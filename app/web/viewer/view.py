@@ -441,7 +441,7 @@ class View:
             if s is None or s.fit is None or s.fit_id is None:
                 raise ValueError("editing needs a labelled pair in the view")
             if self.draft is None:
-                self.draft = Draft(s.fit, s.fit_id, s.pc1, s.pc2, self._tracker_of())
+                self.draft = Draft(s.fit, s.fit_id, s.pc1, s.pc2, self._tracker_of(), capture=s.capture)
             try:
                 for op in ops:
                     fit = self.draft.apply(op)
