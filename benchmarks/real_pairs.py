@@ -3,7 +3,7 @@ with the Argoverse 2 challenge metric (mean dynamic normalised EPE per class, th
 
     .venv/bin/python benchmarks/real_pairs.py [--preset-av2 argoverse2] [--preset-kitti kitti]
         [--synthetic-seeds 10] [--urban-seeds 10] [--seed-offset 0] [--points 8192|all]
-        [--only av2,icp,kitti94,kitti198,ddf,synthetic,urban]
+        [--only av2,icp,kitti94,kitti198,ddf,synthetic,urban,urban-spin]
 
 Protocol (printed with the table): the whole source scan goes in (ground included) and sfl fits
 its own ground; the flow is scored on |x| < 35 and |y| < 35 (sensor frame), not ground (the pair's
@@ -13,7 +13,9 @@ ego motion and pools the synthetic seeds point by point. Baselines: zero flow, O
 point-to-plane ICP ego only (non-ground points in the box, from the identity), and for the
 ICP-Flow demo pair that method's own ``est_flow``. Hyper-parameters are per dataset preset; the
 ICP-Flow demo pair and KITTI 198-199 are held out from tuning, and ``--seed-offset 10`` scores
-synthetic seeds the tuning never saw. ``--points all`` fits on every non-ground row. The last
+synthetic seeds the tuning never saw; ``urban-spin`` (not run unless named in ``--only``) is
+``urban`` scanned by two spinning lidars half a turn apart, each row with its capture time, as
+Argoverse 2 sweeps are. ``--points all`` fits on every non-ground row. The last
 lines count false movers per case (scored rows that stand, moved more than 5 cm beyond the ego
 motion) and the moving vehicles found on the synthetic scenes.
 """
@@ -55,7 +57,7 @@ def icp_ego_flow(pair, ground1, ground2) -> np.ndarray:
 def load_cases(only: set[str], n_synth: int, *, n_urban: int = 0, seed_offset: int = 0):
     """(name, pair or SyntheticPair, reference ground1, ground2, preset, held_out, peer flow) for
     every available case; synthetic ``benchmark`` seeds ``seed_offset .. + n_synth`` and ``urban``
-    seeds ``seed_offset .. + n_urban``."""
+    (and ``urban-spin``) seeds ``seed_offset .. + n_urban``."""
     from sfl_core.io import load_pair, load_peer_flow
     from sfl_core.synthetic import simulate_pair
 
@@ -76,7 +78,8 @@ def load_cases(only: set[str], n_synth: int, *, n_urban: int = 0, seed_offset: i
         p = load_pair(DATA / "ddf-loss")
         cases.append(("ddf-loss stereo (camera)", p, np.zeros(len(p.pc1), bool), np.zeros(len(p.pc2), bool),
                       "kitti", True, None))
-    for preset, n in (("benchmark", n_synth if "synthetic" in only else 0), ("urban", n_urban if "urban" in only else 0)):
+    for preset, n in (("benchmark", n_synth if "synthetic" in only else 0), ("urban", n_urban if "urban" in only else 0),
+                      ("urban-spin", n_urban if "urban-spin" in only else 0)):
         for s in range(seed_offset, seed_offset + n):
             sim = simulate_pair(preset, seed=s)
             cases.append((f"synthetic {preset} s{s}", sim, sim.pair.ground1, sim.pair.ground2, "kitti",

@@ -23,7 +23,7 @@ from sfl_core.io.pairs import (
 from sfl_core.types import ScanPair
 
 FIELDS = ("pc1", "pc2", "valid1", "valid2", "flow", "ground1", "ground2", "dynamic", "classes",
-          "instances", "ego_T", "intensity1", "intensity2")
+          "instances", "ego_T", "intensity1", "intensity2", "time1", "time2")
 
 
 def rigid(rotvec, t) -> np.ndarray:
@@ -51,6 +51,7 @@ def full_pair(n: int = 40, m: int = 37, seed: int = 0) -> ScanPair:
         ego_T=rigid([0, 0, 0.1], [0.5, 0.0, 0.01]), flow_kind="gt", name="pair-a",
         source=("a.bin", "b.bin"), intensity1=rng.random(n).astype(np.float32),
         intensity2=rng.random(m).astype(np.float32), timestamps=(1.0000000001, 1.1), notes=("note one",),
+        time1=rng.uniform(0, 0.1, n).astype(np.float32), time2=rng.uniform(0, 0.1, m).astype(np.float32),
     )
 
 

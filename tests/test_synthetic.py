@@ -419,3 +419,43 @@ def test_config_types_are_checked():
     with pytest.raises(ValueError, match="SceneConfig.n_vehicles must hold integers"):
         SceneConfig(n_vehicles=(4.5, 8))
     assert SceneConfig(sidewalk_width=[2.0, 3.0]).sidewalk_width == (2.0, 3.0)
+
+
+def test_spinning_lidars_see_a_moving_object_where_it_was_at_each_returns_moment():
+    still, spun = simulate_pair("urban", seed=2), simulate_pair("urban-spin", seed=2)
+    a, b = still.pair, spun.pair
+    assert a.time1 is None and b.time1.dtype == np.float32 and b.time2.shape == (len(b.pc2),)
+    assert 0.0 <= b.time1.min() and b.time1.max() < 0.1 and "spinning lidars" in b.notes[0]
+    # Nothing but the moving objects changes: the sweep is ego-compensated.
+    static = ~a.dynamic
+    np.testing.assert_array_equal(a.pc1[static], b.pc1[static])
+    # Each return's time is its azimuth's moment of the revolution, the lower 32 beams half a turn on.
+    az = np.arctan2(b.pc1[static, 1].astype(np.float64), b.pc1[static, 0])
+    phase = np.where(spun.ring1[static] < 32, 0.0, 0.5)
+    want = np.mod((az + np.pi) / (2 * np.pi) + phase, 1.0) * 0.1
+    near_wrap = np.minimum(want, 0.1 - want) < 1e-4
+    np.testing.assert_allclose(b.time1[static][~near_wrap], want[~near_wrap], atol=2e-6)
+    # A moving object's return is where its surface point was at the return's moment: the
+    # instantaneous return moved along the object's own motion (from its two boxes, world frame)
+    # for that share of the interval.
+    lay, dt, tested = spun.layout, spun.config.dt, 0
+
+    def pose(box):
+        c, s_ = np.cos(box[6]), np.sin(box[6])
+        T = np.eye(4)
+        T[:3, :3] = [[c, -s_, 0], [s_, c, 0], [0, 0, 1]]
+        T[:3, 3] = box[:3]
+        return T
+
+    for k in np.flatnonzero(lay.moving):
+        rows = a.instances == k
+        if rows.sum() < 20:
+            continue
+        tested += 1
+        motion = pose(lay.boxes2[k]) @ np.linalg.inv(pose(lay.boxes1[k]))
+        world = apply_transform(lay.pose1, a.pc1[rows].astype(np.float64))
+        want = world + (apply_transform(motion, world) - world) * (b.time1[rows, None] / dt)
+        np.testing.assert_allclose(apply_transform(lay.pose1, b.pc1[rows].astype(np.float64)), want, atol=1e-4)
+    assert tested >= 3
+    with pytest.raises(ValueError, match="spin_phases"):
+        dataclasses.replace(SCENE_PRESETS["urban-spin"], spin_phases=(0.0, 1.0))

@@ -58,7 +58,7 @@ SCHEMA_VERSION = 1
 
 #: Optional arrays of the canonical file, in the order they are written.
 OPTIONAL_KEYS: tuple[str, ...] = (
-    "flow", "ground1", "ground2", "dynamic", "classes", "instances", "ego_T", "intensity1", "intensity2",
+    "flow", "ground1", "ground2", "dynamic", "classes", "instances", "ego_T", "intensity1", "intensity2", "time1", "time2",
 )
 _ARRAY_KEYS = ("pc1", "pc2", "valid1", "valid2") + OPTIONAL_KEYS
 

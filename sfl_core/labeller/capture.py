@@ -190,6 +190,8 @@ def refit_with_capture_time(
                           dtype=np.int64)
         if len(near) < config.min_rows:
             continue
+        if len(r) > config.max_rows:
+            r = r[np.linspace(0, len(r) - 1, config.max_rows).astype(np.int64)]
         src = apply_transform(ego_T, points1[r], dtype=np.float64)
         t1, tgt, t2 = np.asarray(time1, dtype=np.float64)[r], tgt_all[near], np.asarray(time2, dtype=np.float64)[near]
         times = np.concatenate([t1, t2])

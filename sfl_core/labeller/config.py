@@ -318,6 +318,9 @@ class CaptureConfig:
     """A box needs at least this many rows, and as many target rows around it."""
     reach: float = 1.0
     """Target rows within the moved box's half-diagonal plus this (m) take part."""
+    max_rows: int = 1500
+    """At most this many of a box's rows (an even subset) are registered: a near car's ten
+    thousand rows fix its motion no better than a fraction of them."""
     rounds: int = 3
     """Rounds of undoing the smear with the current motion and registering again."""
     distances: tuple[float, ...] = (0.3, 0.15)

@@ -123,13 +123,21 @@ class SceneConfig:
     """Speed of the ego vehicle (m/s)."""
     ego_yaw_rate: float = 0.2
     """Largest yaw rate of the ego vehicle (rad/s)."""
+    spin_period: float = 0.0
+    """Seconds per lidar revolution; 0 scans each frame at one instant. Otherwise every return is
+    taken at its azimuth's moment of the sweep and a moving object is seen where it was then (the
+    sweep is otherwise ego-compensated, as Argoverse 2's are), and the pair carries each row's
+    time after its scan's timestamp (``time1``, ``time2``)."""
+    spin_phases: tuple[float, ...] = (0.0,)
+    """The phase (share of a revolution) of each lidar, the beams split evenly among them in order:
+    ``(0.0, 0.5)`` is two lidars half a turn apart, as Argoverse 2's two VLP-32C."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.lidar, LidarModel):
             raise ValueError(f"SceneConfig.lidar must be a LidarModel, got {type(self.lidar).__name__}")
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name in ("name", "lidar", "parking", "lanes"):
+            if f.name in ("name", "lidar", "parking", "lanes", "spin_phases"):
                 continue
             if isinstance(f.default, tuple):
                 ok = isinstance(value, (tuple, list)) and len(value) == 2 and all(_is_real(v) and v >= 0 for v in value)
@@ -163,6 +171,12 @@ class SceneConfig:
             raise ValueError(f"SceneConfig.n_moving {self.n_moving} must not exceed n_vehicles {self.n_vehicles}")
         if self.truck_fraction > 1:
             raise ValueError(f"SceneConfig.truck_fraction must be in [0, 1], got {self.truck_fraction}")
+        phases = self.spin_phases
+        if (not isinstance(phases, (tuple, list)) or not phases
+                or not all(_is_real(v) and 0 <= v < 1 for v in phases) or len(phases) > self.lidar.beams):
+            raise ValueError(f"SceneConfig.spin_phases must be 1 to {self.lidar.beams} shares of a revolution in "
+                             f"[0, 1), got {phases!r}")
+        object.__setattr__(self, "spin_phases", tuple(float(v) for v in phases))
         if self.object_range < 8.0:
             raise ValueError(f"SceneConfig.object_range must be at least 8 m, got {self.object_range}")
 
@@ -200,6 +214,12 @@ SCENE_PRESETS["urban"] = replace(
 """``urban``: the ``benchmark`` scene plus every kind of small or slow mover: 5-8 pedestrians
 (3-5 on the sidewalks, 2-3 crossing the road), 1-2 cyclists along the outer lanes and 1-2 slow
 vehicles (0.5-3 m/s) besides the fast ones."""
+
+
+SCENE_PRESETS["urban-spin"] = replace(SCENE_PRESETS["urban"], name="urban-spin", spin_period=0.1, spin_phases=(0.0, 0.5))
+"""``urban-spin``: the ``urban`` scene scanned by two lidars half a turn apart, 0.1 s per
+revolution, each return taken at its moment of the sweep: a car at 10 m/s shows two copies half
+a metre apart, as on Argoverse 2 (what the labeller's capture step undoes)."""
 
 
 def resolve_config(config: SceneConfig | str) -> SceneConfig:
@@ -624,6 +644,28 @@ def _labels(hits: LidarScan, layout: SceneLayout) -> tuple[np.ndarray, np.ndarra
     return instances, classes.astype(np.int32)
 
 
+def _smear(hits: LidarScan, instances: np.ndarray, layout: SceneLayout, cfg: SceneConfig,
+           pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(points (N,3) float32, time (N,) float32)``: each return's capture time in its sweep (its
+    azimuth's moment, its lidar's phase; the rings split evenly among the lidars) and the point
+    where its object was then, moving at its constant velocity from the scan's instant. pose:
+    the sensor's world pose at that instant."""
+    az = np.arctan2(hits.clean[:, 1], hits.clean[:, 0])
+    lidar = np.minimum(hits.ring * len(cfg.spin_phases) // cfg.lidar.beams, len(cfg.spin_phases) - 1)
+    share = np.mod((az + np.pi) / (2 * np.pi) + np.asarray(cfg.spin_phases)[lidar], 1.0)
+    time = share * cfg.spin_period
+    points = hits.points.astype(np.float64)
+    for k in np.flatnonzero(layout.moving):
+        rows = instances == k
+        if not rows.any():
+            continue
+        motion = _box_pose(layout.boxes2[k]) @ np.linalg.inv(_box_pose(layout.boxes1[k]))  # world, over dt
+        world = apply_transform(pose, points[rows])
+        world += (apply_transform(motion, world) - world) * (time[rows] / cfg.dt)[:, None]
+        points[rows] = apply_transform(np.linalg.inv(pose), world)
+    return points.astype(np.float32), time.astype(np.float32)
+
+
 def simulate_pair(config: SceneConfig | str = "default", *, seed: int = 0) -> SyntheticPair:
     """Draw the scene for ``seed`` and scan it twice, ``config.dt`` apart; deterministic for a seed.
 
@@ -657,7 +699,10 @@ def simulate_pair(config: SceneConfig | str = "default", *, seed: int = 0) -> Sy
         for b1, b2 in zip(layout.boxes1, layout.boxes2)
     ]) if K else np.zeros((0, 4, 4))
 
-    pc1 = h1.points
+    pc1, pc2, time1, time2 = h1.points, h2.points, None, None
+    if cfg.spin_period > 0:
+        pc1, time1 = _smear(h1, inst1, layout, cfg, layout.pose1)
+        pc2, time2 = _smear(h2, inst2, layout, cfg, layout.pose2)
     moved = apply_transform(ego_T, pc1.astype(np.float64))
     for k in range(K):
         rows = inst1 == k
@@ -667,13 +712,15 @@ def simulate_pair(config: SceneConfig | str = "default", *, seed: int = 0) -> Sy
     dynamic = (inst1 >= 0) & (layout.moving[np.maximum(inst1, 0)] if K else False)
 
     name = f"synthetic-{cfg.name}-seed{seed}"
+    how = ("instantaneous scans" if cfg.spin_period == 0 else
+           f"spinning lidars, {cfg.spin_period} s per revolution at phases {', '.join(map(str, cfg.spin_phases))}")
     pair = ScanPair(
-        pc1=pc1, pc2=h2.points, flow=flow, flow_kind="gt", frame="lidar", name=name,
+        pc1=pc1, pc2=pc2, flow=flow, flow_kind="gt", frame="lidar", name=name, time1=time1, time2=time2,
         ground1=h1.kind == KIND_GROUND, ground2=h2.kind == KIND_GROUND,
         dynamic=np.asarray(dynamic, dtype=bool), classes=cls1, instances=inst1, ego_T=ego_T,
         intensity1=intensity[0], intensity2=intensity[1], timestamps=(0.0, float(cfg.dt)),
         notes=(f"synthetic {cfg.name} scene, seed {seed}: {K} objects, {int(layout.moving.sum())} moving; "
-               f"instantaneous scans, range noise {cfg.lidar.range_noise_std} m",),
+               f"{how}, range noise {cfg.lidar.range_noise_std} m",),
     )
     return SyntheticPair(
         pair=pair,
