@@ -25,8 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..frames import apply_transform
-from ..ops.planar_icp import apply_planar_motion
-from ..ops.robust import tukey_weights
+from ..ops.planar_icp import apply_planar_motion, planar_step
 from ..preprocess.normals import estimate_normals
 from .config import CaptureConfig
 
@@ -116,23 +115,10 @@ def timed_planar_icp(src, t1, tgt, t2, dt, *, centre, init, distances, iteration
             ok = idx < len(tt)
             if ok.sum() < 3:
                 break
-            yo, j = y[ok], idx[ok]
-            q, nq = tt[j], normals[j]
-            r = ((yo - q) * nq).sum(1)
-            w = tukey_weights(r, k)
-            scale = 1.0 + (t2[j] - t1[ok]) / dt
-            d = yo - (c + np.array([m[1], m[2], 0.0]))
-            a = np.stack([nq[:, 1] * d[:, 0] - nq[:, 0] * d[:, 1], nq[:, 0], nq[:, 1]], axis=1) * scale[:, None]
-            if not fit_yaw:
-                a = a[:, 1:]
-            H = (a * w[:, None]).T @ a
-            g = (a * w[:, None]).T @ r
-            H[np.diag_indices(len(H))] += 1e-6 * (1.0 + w.sum())
-            step = -np.linalg.solve(H, g)
-            if fit_yaw:
-                m += step
-            else:
-                m[1:] += step
+            j = idx[ok]
+            step = planar_step(y[ok], tt[j], normals[j], c, m, k, fit_yaw=fit_yaw,
+                               scale=1.0 + (t2[j] - t1[ok]) / dt)
+            m += step
             if np.abs(step).max() < tol:
                 break
     return m

@@ -19,7 +19,7 @@ import numpy as np
 from .knn import NNIndex
 from .robust import tukey_weights
 
-__all__ = ["planar_icp", "apply_planar_motion"]
+__all__ = ["planar_icp", "planar_step", "apply_planar_motion"]
 
 
 def apply_planar_motion(points: np.ndarray, centre: np.ndarray, motion: np.ndarray) -> np.ndarray:
@@ -77,21 +77,33 @@ def planar_icp(
             ok = idx < index.n
             if ok.sum() < 3:
                 break
-            yo, q, nq = y[ok], tgt[idx[ok]], tgt_normals[idx[ok]]
-            r = ((yo - q) * nq).sum(1)  # (C,) point-to-plane residuals
-            w = tukey_weights(r, k)
-            d = yo - (c + np.array([m[1], m[2], 0.0]))  # offsets from the moved centre
-            a = np.stack([nq[:, 1] * d[:, 0] - nq[:, 0] * d[:, 1], nq[:, 0], nq[:, 1]], axis=1)  # (C, 3)
-            if not fit_yaw:
-                a = a[:, 1:]
-            H = (a * w[:, None]).T @ a
-            g = (a * w[:, None]).T @ r
-            H[np.diag_indices(len(H))] += 1e-6 * (1.0 + w.sum())
-            step = -np.linalg.solve(H, g)
-            if fit_yaw:
-                m += step
-            else:
-                m[1:] += step
+            step = planar_step(y[ok], tgt[idx[ok]], tgt_normals[idx[ok]], c, m, k, fit_yaw=fit_yaw)
+            m += step
             if np.abs(step).max() < tol:
                 break
     return m
+
+
+def planar_step(moved: np.ndarray, q: np.ndarray, nq: np.ndarray, centre: np.ndarray, motion: np.ndarray,
+                width: float, *, fit_yaw: bool = True, scale: np.ndarray | None = None) -> np.ndarray:
+    """One robust Gauss-Newton step of point-to-plane ICP over ``[yaw, tx, ty]``, ``(3,)`` float64
+    (its yaw 0 when not ``fit_yaw``).
+
+    moved: (C,3) source points under ``motion`` (target frame); q, nq: (C,3) their target
+    correspondences and unit normals; centre: (3,) the rotation centre; width: the Tukey
+    biweight's width (residuals beyond it do not pull). scale: optional (C,) factor on each
+    correspondence's Jacobian (a residual that moves ``scale`` times as fast as the motion).
+    """
+    r = ((moved - q) * nq).sum(1)  # (C,) point-to-plane residuals
+    w = tukey_weights(r, width)
+    d = moved - (centre + np.array([motion[1], motion[2], 0.0]))  # offsets from the moved centre
+    a = np.stack([nq[:, 1] * d[:, 0] - nq[:, 0] * d[:, 1], nq[:, 0], nq[:, 1]], axis=1)  # (C, 3)
+    if scale is not None:
+        a = a * scale[:, None]
+    if not fit_yaw:
+        a = a[:, 1:]
+    H = (a * w[:, None]).T @ a
+    g = (a * w[:, None]).T @ r
+    H[np.diag_indices(len(H))] += 1e-6 * (1.0 + w.sum())
+    step = -np.linalg.solve(H, g)
+    return step if fit_yaw else np.concatenate([[0.0], step])
