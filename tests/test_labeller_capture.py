@@ -126,8 +126,10 @@ def test_bad_arguments_are_refused():
         refit_with_capture_time(points1, t1[:5], points2, t2, EGO, DT, BOX[None], rows, TRUE[None], CaptureConfig())
     with pytest.raises(ValueError, match="must match"):
         refit_with_capture_time(points1, t1, points2, t2, EGO, DT, BOX[None], rows + rows, TRUE[None], CaptureConfig())
-    with pytest.raises(ValueError, match="rounds|distances"):
+    with pytest.raises(ValueError, match="distances positive"):
         CaptureConfig(distances=())
+    with pytest.raises(ValueError, match="iterations must be at least 1"):
+        CaptureConfig(iterations=0)
 
 
 def test_the_pipeline_uses_capture_times_when_the_scans_have_them():

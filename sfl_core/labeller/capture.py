@@ -9,11 +9,14 @@ of centimetres (measured on the Argoverse 2 pair: 0.1 m on a car passing at 8 m/
 
 With each row's time ``o`` (seconds after its sweep's timestamp) and a box's motion ``D`` over
 the interval ``dt`` between the sweeps, a row seen at ``p`` was at ``p - D(p) * o / dt`` at its
-sweep's timestamp, if the object keeps its velocity within a sweep. Each round undoes the smear
-of the box's rows and of the target rows around it under the current motion, then registers
-the one onto the other (:func:`~sfl_core.ops.planar_icp.planar_icp`, from the current motion).
-The motion is the box's motion between the timestamps, which is what its flow is: each row of
-the source moves by it from where it was seen, as in a box-derived ground truth.
+sweep's timestamp, if the object keeps its velocity within a sweep. The refit is robust
+point-to-plane Gauss-Newton over ``[yaw, tx, ty]`` from the labeller's motion
+(:func:`timed_planar_icp`): every step undoes the smear of the box's rows and of the target rows
+around it under the motion being fitted, so it minimises one objective (undoing the smear with a
+motion, then registering, then undoing again drifts: measured, the Argoverse 2 car's yaw moved
+0.05 rad over four such rounds). The motion is the box's motion between the timestamps, which is
+what its flow is: each row of the source moves by it from where it was seen, as in a
+box-derived ground truth.
 
 The refit is kept when it fits the target better (the mean truncated distance, each side undone
 under its own motion) and when it changes the motion by no more than the smear can explain: the

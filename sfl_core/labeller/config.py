@@ -321,13 +321,11 @@ class CaptureConfig:
     max_rows: int = 1500
     """At most this many of a box's rows (an even subset) are registered: a near car's ten
     thousand rows fix its motion no better than a fraction of them."""
-    rounds: int = 3
-    """Rounds of undoing the smear with the current motion and registering again."""
     distances: tuple[float, ...] = (0.3, 0.15)
-    """Correspondence distances (m) of each round's planar ICP stages, coarse to fine."""
+    """Correspondence distances (m) of the refit's stages, coarse to fine."""
     iterations: int = 8
-    """At most this many Gauss-Newton steps per stage (each round starts from the last one's
-    motion, so few are needed)."""
+    """At most this many Gauss-Newton steps per stage (it starts from the labeller's motion, so
+    few are needed)."""
     yaw_length: float = 2.5
     """Boxes longer than this (m) refit their yaw too; shorter ones only their x-y shift."""
     tau: float = 0.2
@@ -337,8 +335,8 @@ class CaptureConfig:
     times its rows' spread of capture times, plus this (m)."""
 
     def __post_init__(self) -> None:
-        if self.rounds < 1 or not self.distances or min(self.distances) <= 0:
-            raise ValueError("capture: rounds must be at least 1 and distances positive")
+        if self.iterations < 1 or not self.distances or min(self.distances) <= 0:
+            raise ValueError("capture: iterations must be at least 1 and distances positive")
 
 
 @dataclass(frozen=True)
