@@ -3,7 +3,7 @@ with the Argoverse 2 challenge metric (mean dynamic normalised EPE per class, th
 
     .venv/bin/python benchmarks/real_pairs.py [--preset-av2 argoverse2] [--preset-kitti kitti]
         [--synthetic-seeds 10] [--urban-seeds 10] [--seed-offset 0] [--points 8192|all]
-        [--only av2,icp,kitti94,kitti198,ddf,synthetic,urban,urban-spin]
+        [--only av2,icp,kitti94,kitti198,ddf,synthetic,urban,urban-spin] [--ego estimate|poses|poses-init]
 
 Protocol (printed with the table): the whole source scan goes in (ground included) and sfl fits
 its own ground; the flow is scored on |x| < 35 and |y| < 35 (sensor frame), not ground (the pair's
@@ -15,7 +15,9 @@ ICP-Flow demo pair that method's own ``est_flow``. Hyper-parameters are per data
 ICP-Flow demo pair and KITTI 198-199 are held out from tuning, and ``--seed-offset 10`` scores
 synthetic seeds the tuning never saw; ``urban-spin`` (not run unless named in ``--only``) is
 ``urban`` scanned by two spinning lidars half a turn apart, each row with its capture time, as
-Argoverse 2 sweeps are. ``--points all`` fits on every non-ground row. The last
+Argoverse 2 sweeps are. ``--points all`` fits on every non-ground row. ``--ego poses`` holds each
+pair's own ego motion (the AV2 challenge's convention: its ground truth and its ego compensation
+use the log's poses; on the KITTI pairs, whose flow is ego-only, it scores nothing). The last
 lines count false movers per case (scored rows that stand, moved more than 5 cm beyond the ego
 motion) and the moving vehicles found on the synthetic scenes.
 """
@@ -167,12 +169,16 @@ def main() -> None:
     ap.add_argument("--points", default="preset", help="points sampled per scan: the preset's, a number, or all")
     ap.add_argument("--only", default="av2,icp,kitti94,kitti198,ddf,synthetic,urban")
     ap.add_argument("--no-baselines", action="store_true")
+    ap.add_argument("--ego", default="estimate", choices=("estimate", "poses", "poses-init"),
+                    help="what each pair's own ego_T is worth (estimate: ignored, the scans alone; poses: held, "
+                         "the convention of the AV2 challenge, which hands methods the poses)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     only = set(args.only.split(","))
     configs = {}
     for key, name in (("argoverse2", args.preset_av2), ("kitti", args.preset_kitti)):
         cfg = resolve_labeller_config(name)
+        cfg = dataclasses.replace(cfg, ego_mode=args.ego)
         if args.points != "preset":
             n = None if args.points == "all" else int(args.points)
             cfg = dataclasses.replace(cfg, preprocess=dataclasses.replace(cfg.preprocess, n_points=n))
@@ -189,7 +195,7 @@ def main() -> None:
         kw = {"mask": mask, "dynamic": pair.dynamic, "classes": pair.classes, "ego_flow": ego}
         label, cfg = configs[preset]
         t = time.perf_counter()
-        fit = estimate(pair, cfg)
+        fit = estimate(pair, cfg, pose_ego=None if args.ego == "estimate" else pair.ego_T)
         dt = time.perf_counter() - t
         times.append(dt)
         m = scene_flow_metrics(fit.flow, pair.flow, **kw)
@@ -225,8 +231,9 @@ def main() -> None:
             challenge_rows.append(row)
 
     points = "" if args.points == "preset" else f", {args.points} points per scan"
+    ego_words = "" if args.ego == "estimate" else f", ego {args.ego} (each pair's own ego_T)"
     print("protocol: whole source scan in; scored on |x|<35, |y|<35, non-ground (reference ground), "
-          f"real second scan as target; EPE in metres{points}")
+          f"real second scan as target; EPE in metres{points}{ego_words}")
     if rows:
         print(format_metrics_table(rows))
     if challenge_rows:
