@@ -37,7 +37,7 @@ from .labeller.config import LabellerConfig, resolve_labeller_config
 from .labeller.distance import hidden_from_sensor, plane_residual, vertical_fov
 from .labeller.ego import ego_disagreement, estimate_ego, off_plane_part, polish_ego
 from .labeller.fit import MotionFit
-from .labeller.flow import box_transforms, ground_rises, rigid_flow, vertical_offsets
+from .labeller.flow import box_motion, box_transforms, ground_rises, rigid_flow, vertical_offsets
 from .labeller.keep import keep_boxes, lowest_rows
 from .labeller.movers import find_movers
 from .labeller.optimize import optimize_motion
@@ -231,8 +231,7 @@ def estimate(
     timings["movers"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    box_T = box_T.copy()  # refitted in place
-    capture_report = _capture_step(pair, prep, cfg, res.ego_T, tight, box_T, kept, point_box)
+    box_T, capture_report = _capture_step(pair, prep, cfg, res.ego_T, tight, box_T, kept, point_box)
     timings["capture"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -288,37 +287,37 @@ def estimate(
 
 
 def _capture_step(pair: ScanPair, prep: PreparedPair, cfg: LabellerConfig, ego_T: np.ndarray, boxes: np.ndarray,
-                  box_T: np.ndarray, kept: np.ndarray, point_box: np.ndarray) -> dict[str, Any]:
-    """Refit the kept moving boxes with the rows' capture times (in place in ``box_T (K,4,4)``)
-    when both scans record them; returns what was done, or why not, for ``info["capture"]``."""
+                  box_T: np.ndarray, kept: np.ndarray, point_box: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+    """``(box_T (K,4,4), report)``: the kept moving boxes refitted with the rows' capture times
+    when both scans record them (a new array where a box changed), and what was done, or why
+    not, for ``info["capture"]``."""
     if not cfg.capture.enabled:
-        return {"skipped": "disabled"}
+        return box_T, {"skipped": "disabled"}
     times = capture_times(pair)
     if times is None:
-        return {"skipped": "the scans record no per-point capture time" if pair.time1 is None or pair.time2 is None
-                else "the pair has no increasing sweep timestamps"}
+        return box_T, {"skipped": "the scans record no per-point capture time" if pair.time1 is None or pair.time2 is None
+                       else "the pair has no increasing sweep timestamps"}
     time1, time2, dt = times
-    # Each box's planar motion relative to the ego motion, about its own (grown) box's ego-moved
-    # centre: exact for the planar transforms the keep and movers steps build.
-    rel = box_T @ np.linalg.inv(ego_T)
-    c = apply_transform(ego_T, boxes[:, :3], dtype=np.float64)
-    shift = np.einsum("kij,kj->ki", rel[:, :3, :3], c) + rel[:, :3, 3] - c
-    motion = np.column_stack([np.arctan2(rel[:, 1, 0], rel[:, 0, 0]), shift[:, 0], shift[:, 1]])
-    cand = np.flatnonzero(kept & (np.hypot(motion[:, 1], motion[:, 2]) >= cfg.capture.min_motion))
+    # Each kept box's planar motion relative to the ego motion, about its own (grown) box's
+    # ego-moved centre: exact for the planar transforms the keep and movers steps build.
+    on = np.flatnonzero(kept)
+    motion = np.array([box_motion(ego_T, boxes[k], box_T[k]) for k in on]).reshape(-1, 3)
+    fast = np.hypot(motion[:, 1], motion[:, 2]) >= cfg.capture.min_motion
+    cand, motion = on[fast], motion[fast]
     if not len(cand):
-        return {"boxes": 0, "refitted": 0, "dt_s": dt}
+        return box_T, {"boxes": 0, "refitted": 0, "dt_s": dt}
     order = np.argsort(point_box, kind="stable")
     bounds = np.searchsorted(point_box[order], np.stack([cand, cand + 1]))
     rows = tuple(order[a:b] for a, b in bounds.T)
     valid2 = pair.valid2 & np.isfinite(pair.pc2).all(axis=1)
     on2 = prep.crop2 & ~prep.ground2 & valid2
     new, done = refit_with_capture_time(
-        pair.pc1, time1, pair.pc2[on2], time2[on2], ego_T, dt, boxes[cand], rows, motion[cand],
+        pair.pc1, time1, pair.pc2[on2], time2[on2], ego_T, dt, boxes[cand], rows, motion,
         cfg.capture, sensor=tuple(cfg.preprocess.sensor_origin))
-    for j in np.flatnonzero(done):
-        k = cand[j]
-        box_T[k] = box_transforms(ego_T, boxes[k:k + 1], new[j:j + 1])[0]
-    return {"boxes": int(len(cand)), "refitted": int(done.sum()), "dt_s": dt}
+    if done.any():
+        box_T = box_T.copy()
+        box_T[cand[done]] = box_transforms(ego_T, boxes[cand[done]], new[done])
+    return box_T, {"boxes": int(len(cand)), "refitted": int(done.sum()), "dt_s": dt}
 
 
 def _ego_mode(requested: str, pose_ego) -> tuple[str, np.ndarray | None, str | None]:

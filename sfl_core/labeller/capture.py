@@ -56,13 +56,8 @@ def undo_smear(points: np.ndarray, time: np.ndarray, dt: float, centre: np.ndarr
     motion maps onto them.
     """
     pts = np.asarray(points, dtype=np.float64)
-    if target:
-        c, s = np.cos(motion[0]), np.sin(motion[0])
-        d = pts - centre - np.array([motion[1], motion[2], 0.0])
-        start = np.empty_like(d)
-        start[:, 0] = c * d[:, 0] + s * d[:, 1] + centre[0]
-        start[:, 1] = -s * d[:, 0] + c * d[:, 1] + centre[1]
-        start[:, 2] = d[:, 2] + centre[2]
+    if target:  # the motion's inverse: back by the shift, then the opposite turn about the centre
+        start = apply_planar_motion(pts - np.array([motion[1], motion[2], 0.0]), centre, np.array([-motion[0], 0.0, 0.0]))
         shift = pts - start
     else:
         shift = apply_planar_motion(pts, centre, motion) - pts
@@ -168,6 +163,7 @@ def refit_with_capture_time(
     if not config.enabled or len(points2) < config.min_rows or not len(boxes):
         return out, refitted
     tgt_all = np.asarray(points2, dtype=np.float64)
+    time1, time2 = np.asarray(time1, dtype=np.float64), np.asarray(time2, dtype=np.float64)
     tree = cKDTree(tgt_all[:, :2])
     centres = apply_transform(ego_T, boxes[:, :3], dtype=np.float64)
     for k, (box, r, m0) in enumerate(zip(boxes, rows, motion)):
@@ -182,7 +178,7 @@ def refit_with_capture_time(
         if len(r) > config.max_rows:
             r = r[np.linspace(0, len(r) - 1, config.max_rows).astype(np.int64)]
         src = apply_transform(ego_T, points1[r], dtype=np.float64)
-        t1, tgt, t2 = np.asarray(time1, dtype=np.float64)[r], tgt_all[near], np.asarray(time2, dtype=np.float64)[near]
+        t1, tgt, t2 = time1[r], tgt_all[near], time2[near]
         times = np.concatenate([t1, t2])
         spread = float(np.percentile(times, 95) - np.percentile(times, 5))
         bound = step / dt * spread + config.slack
