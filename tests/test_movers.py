@@ -67,6 +67,29 @@ def test_a_walking_pedestrian_the_boxes_miss_is_found_and_a_wrong_small_box_is_r
 
 
 @pytest.mark.slow
+def test_cars_passing_beside_the_sensor_are_found():
+    import torch
+
+    from sfl_core.pipeline import estimate
+    from sfl_core.synthetic import simulate_pair
+
+    torch.set_num_threads(1)
+    cfg = resolve_labeller_config("kitti")
+    # Urban seed 9, car 3: 24k rows passing 2.7 m beside the sensor at 1.39 m per scan, of which
+    # the lidar sees only the side (one face 5 m long, 0.15 m thick); no box takes it, and its
+    # motion along itself shows only at its ends.
+    sim = simulate_pair("urban", seed=9)
+    assert sim.object_classes[3] == 18 and sim.moving[3]
+    fit = estimate(sim.pair, cfg)
+    assert _instance_epe(sim.pair, fit, 3) < 0.1  # 1.39 with the car left standing
+    # Urban seed 18, car 1: 7.8k rows at 6 m, 1.16 m per scan, whose 60 screened rows gain 0.016
+    # (all of them 0.032): the screen's lower bar sends it on to the verification.
+    sim = simulate_pair("urban", seed=18)
+    assert sim.object_classes[1] == 18 and sim.moving[1]
+    assert _instance_epe(sim.pair, estimate(sim.pair, cfg), 1) < 0.1
+
+
+@pytest.mark.slow
 def test_a_scene_where_nothing_moves_gets_no_movers():
     import torch
 
@@ -125,8 +148,12 @@ def test_only_object_sized_pieces_away_from_the_sensor_can_move():
     rng = np.random.default_rng(2)
     person = np.c_[rng.uniform(9.8, 10.2, 100), rng.uniform(-0.2, 0.2, 100), rng.uniform(0, 1.7, 100)]
     assert _plausible(person, np.array([10.0, 0.0, 0.85, 1.0, 0.8, 1.7, 0.0]), cfg)
-    wall = np.c_[rng.uniform(5, 9, 100), np.full(100, 3.0), rng.uniform(0, 2, 100)]  # one face, 4 m long
-    assert not _plausible(wall, np.array([7.0, 3.0, 1.0, 4.0, 0.8, 2.0, 0.0]), cfg)
+    # One face 4 m long may be a car's side (its motion is judged once known, see _face_moves);
+    # one 8 m long is a wall.
+    side = np.c_[rng.uniform(5, 9, 100), np.full(100, 3.0), rng.uniform(0, 2, 100)]
+    assert _plausible(side, np.array([7.0, 3.0, 1.0, 4.2, 0.8, 2.0, 0.0]), cfg)
+    wall = np.c_[rng.uniform(1, 9, 200), np.full(200, 3.0), rng.uniform(0, 2, 200)]
+    assert not _plausible(wall, np.array([5.0, 3.0, 1.0, 8.2, 0.8, 2.0, 0.0]), cfg)
     assert not _plausible(person - [9.0, 0.0, 0.0], np.array([1.0, 0.0, 0.85, 1.0, 0.8, 1.7, 0.0]), cfg)
     assert not _plausible(person, np.array([10.0, 0.0, 2.0, 12.0, 3.0, 4.0, 0.0]), cfg)
 
@@ -422,6 +449,8 @@ def test_a_long_face_sliding_along_itself_is_no_mover_but_a_car_side_with_free_e
     box = np.array([0.5, -8.5, -0.6, 9.0, 0.3, 1.9, 0.0])
     assert not _face_moves(fence, box, np.array([0.0, 2.7, 0.0]), np.eye(4), views, cfg)  # along itself
     assert _face_moves(fence, box, np.array([0.0, 0.0, 0.3]), np.eye(4), views, cfg)  # across itself
+    # ... a kept box's; a face the movers pass finds moving across itself is the scan pattern.
+    assert not _face_moves(fence, box, np.array([0.0, 0.0, 0.3]), np.eye(4), views, cfg, across=False)
     # A car's side, 4.5 m, its ends its own outline: its motion along itself shows at its ends.
     side = np.c_[rng.uniform(2, 6.5, 600), np.full(600, -6.0), rng.uniform(-1.2, 0.2, 600)]
     moved = side + [0.8, 0.0, 0.0]

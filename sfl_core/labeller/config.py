@@ -410,7 +410,9 @@ class MoversConfig:
     max_face_length: float = 2.5
     """... and one longer than this (m) is a wall, a fence or a vehicle's side, whose apparent
     motion across itself comes from the scan pattern (measured: the only false movers of the
-    tuning scenes were such faces) and along itself is not observable: not a mover."""
+    tuning scenes were such faces): not a mover, unless it moves along itself, is at most
+    ``end_length`` long and both its ends are its own silhouette in both scans (a car passing
+    beside the sensor, of which the lidar sees only the side)."""
     min_range: float = 2.5
     """Objects nearer than this (m, x-y) to the sensor are the ego vehicle's own body or in the
     lidar's blind zone: not movers."""
@@ -426,6 +428,10 @@ class MoversConfig:
     """Tangential slack (m) of the scoring distance (see :func:`~sfl_core.labeller.distance.plane_residual`)."""
     min_gain: float = 0.02
     """A motion is kept when it lowers the object's mean distance by at least this (m) ..."""
+    screen_gain: float = 0.01
+    """(The screen sends an object on to the verification at this gain (m), or its own smaller
+    bar: its x-y shift of 60 rows without a yaw finds less than the verification's registration
+    of all of them, 0.016 against 0.032 for a car passing 6 m beside the sensor.)"""
     max_ratio: float = 0.6
     """... to at most this share of its distance under the ego motion ..."""
     min_motion: float = 0.05
@@ -480,7 +486,8 @@ class MoversConfig:
     small_min_gain: float = 0.006
     """... needs a gain of only this (m: a pedestrian's 0.1 m step lowers the mean distance of
     rows that mostly slide along their own surface by little; one crossing 7 m ahead at 0.11 m
-    per scan gains 0.009) ..."""
+    per scan gains 0.009; and so does a single face, see ``max_face_length``, moving along itself,
+    whose rows but its ends slide along it at no cost) ..."""
     small_max_motion: float = 0.8
     """... moves at most this far (m per scan; 8 m/s allows a cyclist whose box holds only its
     rider): a longer motion found for one matches it to another object of the target."""

@@ -13,20 +13,22 @@ pass looks at every object-sized piece of the scene again:
    moving (P_M at least ``hint_probability``) that the keep step dropped, with their motion.
 2. **Screen** (all candidates at once, on the sample): an x-y shift per candidate by robust
    point-to-plane ICP from no motion (and from the hint), kept when it lowers the candidate's
-   mean distance by ``min_gain`` (``small_min_gain`` for pedestrian-sized pieces) and to at most
-   ``max_ratio`` of it.
+   mean distance by ``screen_gain`` (``small_min_gain`` for pedestrian-sized pieces) and to at
+   most ``max_ratio`` of it.
 3. **Verify** (the survivors, at full resolution): the object's rows inside its rectangle, the
    target's rows around it with their own normals, the same registration from the screen's
    shift, from no motion, from the hint and from a coarse translation grid, with a yaw for
    objects longer than ``yaw_length`` (at most ``max_yaw``), then slid along the object's long
    side to where its end rows fit point to point (the scoring slack leaves that position open
-   where the object's faces lie along it); the same verdict, then the motion
+   where the object's faces lie along it); the same verdict with ``min_gain``, then the motion
    keeps only its components along directions the object's surfaces observe (a car side slides
    along itself; a short object whose ends along a direction are its own silhouette in both
    scans, nothing nearer hiding them, shows that direction at its ends) and must still move the
    object at least ``min_motion``; and the target scan must not hide more than ``max_hidden`` of
    the object's old place behind something nearer (what vanished behind a passing van is not
-   known to have moved).
+   known to have moved). A single long face (a car seen side-on beside the sensor) moves only
+   along itself and only when its ends are its own silhouette in both scans (:func:`_face_moves`);
+   a longer one is a wall.
 4. **Ground rows** (in :func:`sfl_core.pipeline.estimate`): a found mover's lowest rows that the
    ground fit took (feet, tyres, bumpers) move with it, as a kept box's do.
 """
@@ -205,6 +207,8 @@ def find_movers(
         if fitted is None:
             continue
         motion, gain = fitted
+        if not _face_moves(points1[rows], box, motion, ego_T, ends, config, across=False):
+            continue
         if how[g] == SPLIT and np.hypot(motion[1], motion[2]) < config.split_min_motion:
             continue  # a part chosen for fitting a shift needs a clearer step than a whole object
         claimed[rows] = True
@@ -280,37 +284,48 @@ def _moving_part(points1, rows, ego_T, index, normals, shift, config) -> np.ndar
     return rows[np.isfinite(near)]
 
 
-def _face_moves(pts, box, motion, ego_T, ends, config) -> bool:
-    """Whether a kept box's motion (``motion`` (3,) [yaw, tx, ty] relative to the ego motion) is
-    one its rows ``pts (P,3)`` (source frame) can show. A single face (its rows within
-    ``face_thickness`` of one line) longer than ``max_face_length`` that moves mostly along
-    itself shows that only at its ends: it moves when it is at most ``end_length`` long and both
-    ends are its own outline in both scans (a car's side), not when it is longer or its ends
-    are cut (a fence, a facade: the scans sample it at other places, and the optimiser's slack
-    lets it slide)."""
+def _face_axis(pts: np.ndarray, box: np.ndarray, config: MoversConfig) -> tuple[np.ndarray, float] | None:
+    """``(u (2,), length)`` when the rows ``pts (P,3)`` of rectangle ``box`` are a single face:
+    within ``face_thickness`` of the line along the box's heading ``u`` and longer (m, the rows'
+    extent along ``u``) than ``max_face_length``; None otherwise."""
     if len(pts) < 3:
-        return True
+        return None
     u = np.array([np.cos(box[6]), np.sin(box[6])])
-    v = np.array([-u[1], u[0]])
-    thickness = float(np.ptp(pts[:, :2] @ v))
-    length = float(np.ptp(pts[:, :2] @ u))
-    if thickness >= config.face_thickness or length <= config.max_face_length:
+    xy = pts[:, :2]
+    length = float(np.ptp(xy @ u))
+    if float(np.ptp(xy @ np.array([-u[1], u[0]]))) >= config.face_thickness or length <= config.max_face_length:
+        return None
+    return u, length
+
+
+def _face_moves(pts, box, motion, ego_T, ends, config, *, across: bool = True) -> bool:
+    """Whether a motion (``motion`` (3,) [yaw, tx, ty] relative to the ego motion) is one the
+    rows ``pts (P,3)`` (source frame) of rectangle ``box`` can show. A single face (see
+    :func:`_face_axis`) that moves mostly along itself shows that only at its ends: it moves when
+    it is at most ``end_length`` long and both ends are its own outline in both scans (a car's
+    side), not when it is longer or its ends are cut (a fence, a facade: the scans sample it at
+    other places, and the optimiser's slack lets it slide). One that moves mostly across itself
+    moves when ``across`` (a kept box's motion, which the optimiser found against the whole
+    scene); a face this pass finds moving across itself is the scan pattern (``max_face_length``)."""
+    face = _face_axis(pts, box, config)
+    if face is None:
         return True
-    along, across = abs(float(motion[1:3] @ u)), abs(float(motion[1:3] @ v))
-    if along <= max(config.min_motion, across):
-        return True
+    u, _ = face
+    along, off = abs(float(motion[1:3] @ u)), abs(float(motion[1:3] @ np.array([-u[1], u[0]])))
+    if along <= max(config.min_motion, off):
+        return across
     moved = apply_transform(ego_T, pts, dtype=np.float64) + np.array([motion[1], motion[2], 0.0])
     return ends.ends_free(pts, moved, u, max_length=config.end_length)
 
 
 def _plausible(pts: np.ndarray, box: np.ndarray, config: MoversConfig) -> bool:
     """Whether an object's rows ``pts (P,3)`` in rectangle ``box`` can be a mover: no larger than
-    ``max_size``, not a single long face, not at the sensor."""
+    ``max_size``, not a single face longer than ``end_length`` (a wall; a shorter one may be a
+    car's side, judged by :func:`_face_moves` once its motion is known), not at the sensor."""
     if np.any(box[3:6] > np.asarray(config.max_size)) or np.hypot(box[0], box[1]) < config.min_range:
         return False
-    across = np.array([-np.sin(box[6]), np.cos(box[6])])
-    thickness = float(np.ptp(pts[:, :2] @ across))
-    return not (thickness < config.face_thickness and box[3] > config.max_face_length)
+    face = _face_axis(pts, box, config)
+    return face is None or face[1] <= config.end_length
 
 
 def _local_target(points2, points1, ego_T, rects, config, sensor, reach: float = 2.5):
@@ -546,7 +561,7 @@ def _screen(points1, objects, rects, hint_of, ego_T, index, normals, config, rng
         better = c < best_cost
         best[better], best_cost[better] = shift[better], c[better]
     gain = np.array([_min_gain(r, config, pad=0.3) for r in rects])
-    passed = (sizes >= config.min_points) & (base - best_cost >= gain) \
+    passed = (sizes >= config.min_points) & (base - best_cost >= np.minimum(gain, config.screen_gain)) \
         & (best_cost <= config.max_ratio * base) & (np.linalg.norm(best, axis=1) >= config.min_motion)
     # An object of a few rows has too few normals for one ICP from no motion to find its step (a
     # far pedestrian's 18 rows): it goes to the verification's grid when the ego motion leaves
@@ -725,7 +740,8 @@ def _register(pts, box, ego_T, index, normals, shift, hint, config, rng, ends=No
     # that it moves, its whole registered step is the motion (projecting a pedestrian's step on
     # the one direction its few normals observe turns it).
     return _Fit(base=base, best=best, best_cost=best_cost, observed=observed, cost=cost,
-                min_gain=_min_gain(box, config), hidden_of=hidden_of, min_step=min_step,
+                min_gain=_min_gain(box, config, face=_face_axis(full, box, config), shift=best[1:]),
+                hidden_of=hidden_of, min_step=min_step,
                 whole=max(box[3], box[4]) < config.small_length)
 
 
@@ -805,11 +821,17 @@ def _refit(pts, box, motion, ego_T, index, normals, config, rng, ends=None):
     return "keep", None
 
 
-def _min_gain(box: np.ndarray, config: MoversConfig, *, pad: float = 0.1) -> float:
+def _min_gain(box: np.ndarray, config: MoversConfig, *, pad: float = 0.1, face: tuple | None = None,
+              shift: np.ndarray | None = None) -> float:
     """The gain (m) a motion of an object of rectangle ``box`` (its rows padded by ``pad``) must
     bring: ``small_min_gain`` for pedestrian-sized ones, whose slow steps lower a mean distance
-    by little, else ``min_gain``."""
+    by little, and for a single face (``face``, see :func:`_face_axis`) whose x-y ``shift`` runs
+    along itself, whose rows but the ends slide along it at no cost (its ends then decide, see
+    :func:`_face_moves`); else ``min_gain``."""
     small = max(box[3], box[4]) - 2 * pad < config.small_length - 0.2
+    if face is not None and shift is not None:
+        u = face[0]
+        small |= abs(float(shift @ u)) > max(config.min_motion, abs(float(shift @ np.array([-u[1], u[0]]))))
     return config.small_min_gain if small else config.min_gain
 
 
