@@ -67,7 +67,7 @@ def test_a_walking_pedestrian_the_boxes_miss_is_found_and_a_wrong_small_box_is_r
 
 
 @pytest.mark.slow
-def test_cars_passing_beside_the_sensor_are_found():
+def test_cars_passing_beside_the_sensor_and_far_fast_ones_are_found():
     import torch
 
     from sfl_core.pipeline import estimate
@@ -82,6 +82,10 @@ def test_cars_passing_beside_the_sensor_are_found():
     assert sim.object_classes[3] == 18 and sim.moving[3]
     fit = estimate(sim.pair, cfg)
     assert _instance_epe(sim.pair, fit, 3) < 0.1  # 1.39 with the car left standing
+    # Car 2 of the same scene: 105 rows at 15 m, 0.79 m per scan, so far from every target row
+    # that the screen's ICP has no neighbour to start from; the verification's grid finds it.
+    assert sim.object_classes[2] == 18 and sim.moving[2]
+    assert _instance_epe(sim.pair, fit, 2) < 0.1  # 0.79 left standing
     # Urban seed 18, car 1: 7.8k rows at 6 m, 1.16 m per scan, whose 60 screened rows gain 0.016
     # (all of them 0.032): the screen's lower bar sends it on to the verification.
     sim = simulate_pair("urban", seed=18)

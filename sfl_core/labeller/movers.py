@@ -14,7 +14,8 @@ pass looks at every object-sized piece of the scene again:
 2. **Screen** (all candidates at once, on the sample): an x-y shift per candidate by robust
    point-to-plane ICP from no motion (and from the hint), kept when it lowers the candidate's
    mean distance by ``screen_gain`` (``small_min_gain`` for pedestrian-sized pieces) and to at
-   most ``max_ratio`` of it.
+   most ``max_ratio`` of it; a piece of a few rows, or one the ego motion leaves far from every
+   target row (a fast far car), goes on to the verification's grid.
 3. **Verify** (the survivors, at full resolution): the object's rows inside its rectangle, the
    target's rows around it with their own normals, the same registration from the screen's
    shift, from no motion, from the hint and from a coarse translation grid, with a yaw for
@@ -521,7 +522,8 @@ def _screen(points1, objects, rects, hint_of, ego_T, index, normals, config, rng
     """``(shifts (G,2), how (G,) int8)``: every candidate object's best x-y shift (by one batched
     translation ICP of at most ``per_object`` of its rows from no motion, and one from the
     hints), and how it goes on: ``FAILED`` (not verified), ``PASSED`` the gain test, ``FEW_ROWS``
-    (an object of a few rows, whose step the verification's grid looks for) or ``SPLIT`` (its
+    (an object of a few rows, or one the ego motion leaves far from every target row, whose step
+    the verification's grid looks for) or ``SPLIT`` (its
     rows the shift brings closer go on alone, see :func:`_moving_part`)."""
     G = len(objects)
     picked = [o if len(o) <= per_object else np.sort(rng.choice(o, per_object, replace=False)) for o in objects]
@@ -568,8 +570,12 @@ def _screen(points1, objects, rects, hint_of, ego_T, index, normals, config, rng
     # it far enough from the target.
     n_rows = np.array([len(o) for o in objects])
     few = (n_rows <= per_object) | ((gain == config.small_min_gain) & (n_rows <= config.small_verify_rows))
+    # So has an object the ego motion leaves far from every target row (a car at 15 m passing at
+    # 8 m/s: its mean distance is most of the truncation), where the ICP found no neighbours to
+    # start from.
+    far = (base >= config.tau / 2) & (base - best_cost < gain)
     how = np.where(passed, PASSED, FAILED).astype(np.int8)
-    how[~passed & few & (sizes >= config.min_points) & (base >= gain)] = FEW_ROWS
+    how[~passed & (few | far) & (sizes >= config.min_points) & (base >= gain)] = FEW_ROWS
     # A slow mover beside something that stands (a car's corner by a bush) is one candidate whose
     # standing rows hide the moving rows' gain: the rows the shift brings clearly closer make a
     # part of their own, verified alone.
