@@ -15,6 +15,7 @@ from sfl_core.labeller.movers import (
     _face_moves,
     _GroundHeight,
     _join_moving,
+    _left_behind,
     _moving_part,
     _object_rows,
     _observed_shift,
@@ -463,3 +464,16 @@ def test_a_long_face_sliding_along_itself_is_no_mover_but_a_car_side_with_free_e
     assert _face_moves(side, car, np.array([0.0, 0.8, 0.0]), np.eye(4), car_views, cfg)
     # A short piece is no face to judge.
     assert _face_moves(side[:50] * [0.3, 1, 1], car, np.array([0.0, 0.8, 0.0]), np.eye(4), car_views, cfg)
+    # Found by the movers pass, the car has left the stretch behind it; a face that is still where
+    # it was (a facade piece slid one gap along) has not, and one that runs out of the target's
+    # crop cannot show its ends.
+    drove, stood = NNIndex(np.vstack([moved, background])), NNIndex(np.vstack([side, background]))
+    u = np.array([1.0, 0.0])
+    assert _left_behind(side, u, np.array([0.8, 0.0]), drove) < 0.05
+    assert _left_behind(side, u, np.array([0.8, 0.0]), stood) > 0.95
+    crop = (np.array([-35.0, -35.0]), np.array([35.0, 35.0]))
+    found = dict(across=False, extent=crop)
+    assert _face_moves(side, car, np.array([0.0, 0.8, 0.0]), np.eye(4), car_views, cfg, target=drove, **found)
+    assert not _face_moves(side, car, np.array([0.0, 0.8, 0.0]), np.eye(4), car_views, cfg, target=stood, **found)
+    found["extent"] = (np.array([-7.0, -7.0]), np.array([7.0, 7.0]))  # the moved side reaches x = 7.3
+    assert not _face_moves(side, car, np.array([0.0, 0.8, 0.0]), np.eye(4), car_views, cfg, target=drove, **found)

@@ -453,6 +453,10 @@ class MoversConfig:
     """... an end is the object's own silhouette when at most this share of its probes is hidden.
     A direction the object's surfaces do not observe counts as observed when the object is at
     most ``end_length`` long along it and both its ends are silhouettes in both scans."""
+    max_left_behind: float = 0.5
+    """A single face the movers pass finds moving along itself moves only when at most this share
+    of the stretch of its old place it vacates still has a target row within 0.1 m (see
+    ``max_face_length``)."""
     end_length: float = 6.0
     """The silhouette-ends rule of ``end_occluded`` holds for objects up to this long (m) along
     the direction (a car beside the sensor shows its side and roof, both along its motion)."""

@@ -172,6 +172,7 @@ def find_movers(
     if not groups:
         return Movers(np.zeros((0, 7)), np.zeros((0, 3)), (), np.zeros(0), tuple(actions), new_motion, face_ok)
     claimed = np.zeros(len(points1), bool)
+    extent = (points2[:, :2].min(axis=0), points2[:, :2].max(axis=0))  # the target's crop
     joins = _join_moving(points1, cores, moving, ego_T, target, normals, config) if moving is not None else []
     for _, rows in joins:
         claimed[rows] = True
@@ -208,7 +209,8 @@ def find_movers(
         if fitted is None:
             continue
         motion, gain = fitted
-        if not _face_moves(points1[rows], box, motion, ego_T, ends, config, across=False):
+        if not _face_moves(points1[rows], box, motion, ego_T, ends, config, across=False, target=target,
+                           extent=extent):
             continue
         if how[g] == SPLIT and np.hypot(motion[1], motion[2]) < config.split_min_motion:
             continue  # a part chosen for fitting a shift needs a clearer step than a whole object
@@ -299,7 +301,8 @@ def _face_axis(pts: np.ndarray, box: np.ndarray, config: MoversConfig) -> tuple[
     return u, length
 
 
-def _face_moves(pts, box, motion, ego_T, ends, config, *, across: bool = True) -> bool:
+def _face_moves(pts, box, motion, ego_T, ends, config, *, across: bool = True, target: NNIndex | None = None,
+                extent: tuple[np.ndarray, np.ndarray] | None = None) -> bool:
     """Whether a motion (``motion`` (3,) [yaw, tx, ty] relative to the ego motion) is one the
     rows ``pts (P,3)`` (source frame) of rectangle ``box`` can show. A single face (see
     :func:`_face_axis`) that moves mostly along itself shows that only at its ends: it moves when
@@ -307,7 +310,12 @@ def _face_moves(pts, box, motion, ego_T, ends, config, *, across: bool = True) -
     side), not when it is longer or its ends are cut (a fence, a facade: the scans sample it at
     other places, and the optimiser's slack lets it slide). One that moves mostly across itself
     moves when ``across`` (a kept box's motion, which the optimiser found against the whole
-    scene); a face this pass finds moving across itself is the scan pattern (``max_face_length``)."""
+    scene); a face this pass finds moving across itself is the scan pattern (``max_face_length``).
+    With ``target`` (the target rows), a face moving along itself must also have left the stretch
+    of its old place behind it (:func:`_left_behind`): a piece of a facade or of a row of parked
+    cars slid one gap along matches its neighbour, and is still where it was. With ``extent``
+    (the x-y corners (2,), (2,) of the target's crop), it must lie, at both places, half a metre
+    inside it: a wall that runs out of the crop seems to slide with the sensor."""
     face = _face_axis(pts, box, config)
     if face is None:
         return True
@@ -315,8 +323,30 @@ def _face_moves(pts, box, motion, ego_T, ends, config, *, across: bool = True) -
     along, off = abs(float(motion[1:3] @ u)), abs(float(motion[1:3] @ np.array([-u[1], u[0]])))
     if along <= max(config.min_motion, off):
         return across
-    moved = apply_transform(ego_T, pts, dtype=np.float64) + np.array([motion[1], motion[2], 0.0])
+    still = apply_transform(ego_T, pts, dtype=np.float64)
+    moved = still + np.array([motion[1], motion[2], 0.0])
+    if extent is not None:
+        lo, hi = np.asarray(extent[0]) + 0.5, np.asarray(extent[1]) - 0.5
+        xy = np.concatenate([still[:, :2], moved[:, :2]])
+        if not np.all((xy > lo) & (xy < hi)):
+            return False
+    if target is not None and _left_behind(still, u, motion[1:3], target) > config.max_left_behind:
+        return False
     return ends.ends_free(pts, moved, u, max_length=config.end_length)
+
+
+def _left_behind(still: np.ndarray, u: np.ndarray, shift: np.ndarray, target: NNIndex, near: float = 0.2) -> float:
+    """The share of an object's rows ``still (P,3)`` (target frame, ego motion alone) in the
+    stretch its x-y ``shift (2,)`` along ``u (2,)`` vacates (the rear ``|shift . u|`` of it, less
+    ``near``) that still have a target row within ``near`` (m, about the scan lines' spacing at
+    30 m): about 0 for a car that drove on, about 1 for something standing."""
+    step = float(shift @ u)
+    s = still[:, :2] @ (u if step > 0 else -u)  # along the motion
+    rear = s <= s.min() + abs(step) - near
+    if rear.sum() < 3:
+        return 0.0
+    d, _ = target.query(still[rear], distance_upper_bound=near)
+    return float(np.isfinite(d).mean())
 
 
 def _plausible(pts: np.ndarray, box: np.ndarray, config: MoversConfig) -> bool:
