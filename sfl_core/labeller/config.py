@@ -455,7 +455,7 @@ class MoversConfig:
     most ``end_length`` long along it and both its ends are silhouettes in both scans."""
     max_left_behind: float = 0.5
     """A single face the movers pass finds moving along itself moves only when at most this share
-    of the stretch of its old place it vacates still has a target row within 0.1 m (see
+    of the stretch of its old place it vacates still has a target row within 0.2 m (see
     ``max_face_length``)."""
     end_length: float = 6.0
     """The silhouette-ends rule of ``end_occluded`` holds for objects up to this long (m) along

@@ -320,8 +320,7 @@ def _face_moves(pts, box, motion, ego_T, ends, config, *, across: bool = True, t
     if face is None:
         return True
     u, _ = face
-    along, off = abs(float(motion[1:3] @ u)), abs(float(motion[1:3] @ np.array([-u[1], u[0]])))
-    if along <= max(config.min_motion, off):
+    if not _moves_along(u, motion[1:3], config):
         return across
     still = apply_transform(ego_T, pts, dtype=np.float64)
     moved = still + np.array([motion[1], motion[2], 0.0])
@@ -333,6 +332,13 @@ def _face_moves(pts, box, motion, ego_T, ends, config, *, across: bool = True, t
     if target is not None and _left_behind(still, u, motion[1:3], target) > config.max_left_behind:
         return False
     return ends.ends_free(pts, moved, u, max_length=config.end_length)
+
+
+def _moves_along(u: np.ndarray, shift: np.ndarray, config: MoversConfig) -> bool:
+    """Whether an x-y ``shift (2,)`` runs mostly along the direction ``u (2,)``: longer along it
+    than across it, and than ``min_motion``."""
+    along, across = abs(float(shift @ u)), abs(float(shift @ np.array([-u[1], u[0]])))
+    return along > max(config.min_motion, across)
 
 
 def _left_behind(still: np.ndarray, u: np.ndarray, shift: np.ndarray, target: NNIndex, near: float = 0.2) -> float:
@@ -866,8 +872,7 @@ def _min_gain(box: np.ndarray, config: MoversConfig, *, pad: float = 0.1, face: 
     :func:`_face_moves`); else ``min_gain``."""
     small = max(box[3], box[4]) - 2 * pad < config.small_length - 0.2
     if face is not None and shift is not None:
-        u = face[0]
-        small |= abs(float(shift @ u)) > max(config.min_motion, abs(float(shift @ np.array([-u[1], u[0]]))))
+        small |= _moves_along(face[0], shift, config)
     return config.small_min_gain if small else config.min_gain
 
 
