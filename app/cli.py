@@ -575,6 +575,9 @@ def estimate(
     threads: int = typer.Option(1, "--threads", min=1, max=MAX_WORKERS, help="torch threads (batch runs use one per process)."),
     ego: Optional[str] = typer.Option(None, "--ego", help="estimate, poses or poses-init (default): what a pair "
                                       "file's ego motion (its poses) is worth; two scans are always estimated."),
+    next_scan: Optional[Path] = typer.Option(
+        None, "--next", help="The scan after the target (same sensor, any scan format): movers too slow for one "
+        "interval to show are looked for against it, over two."),
 ) -> None:
     """Fit boxes and motions to one pair and write a flow for every row of the source file."""
     from app.estimate import run_estimate
@@ -592,6 +595,7 @@ def estimate(
         line = run_estimate(
             source=source, target=target, pair=pair, out=out, preset=preset, frame=frame,
             points=parse_point_count(points, minimum=64), iters=iters, seed=seed, threads=threads, ego=ego,
+            next_scan=next_scan,
         )
     typer.echo(line)
 

@@ -57,18 +57,20 @@ def default_preset(*, source=None, pair=None) -> str:
 
 
 def run_estimate(*, source, target, pair, out, preset, frame, points, iters, seed, threads,
-                 ego: str | None = None) -> str:
+                 ego: str | None = None, next_scan=None) -> str:
     """Load, fit, save; return the one-line summary. Raises ValueError/FileNotFoundError on bad input.
 
     preset: a labeller preset name, or None to pick one from the input's format (:func:`default_preset`).
     points: None (the preset's sample size), a number of points per scan, or ``"all"``.
     ego: ``estimate``, ``poses`` or ``poses-init`` (None: the preset's); a pair file's ``ego_T``
     (its poses) is what the last two use, two scans have none and are estimated.
+    next_scan: optional path of the scan after the target (any scan format, in ``frame``): slow
+    movers are looked for against it too (:mod:`sfl_core.labeller.next_scan`).
     """
     import torch
 
     from app.labelling import fit_metrics
-    from sfl_core.io import load_pair, load_pair_from_scans
+    from sfl_core.io import load_pair, load_pair_from_scans, load_scan
     from sfl_core.labeller.fit import save_fit
     from sfl_core.pipeline import estimate
 
@@ -88,8 +90,9 @@ def run_estimate(*, source, target, pair, out, preset, frame, points, iters, see
         p = load_pair(pair, frame=frame if frame == "camera" else None)
     else:
         p = load_pair_from_scans(source, target, frame=frame)
+    later = None if next_scan is None else load_scan(next_scan, frame=frame)
     t0 = time.perf_counter()
-    fit = estimate(p, cfg, pose_ego=p.ego_T)
+    fit = estimate(p, cfg, pose_ego=p.ego_T, next_scan=later)
     elapsed = time.perf_counter() - t0
     metrics = fit_metrics(p, fit)
     info = dict(fit.info, frame="lidar", load_s=t0 - t_load, source=list(p.source))
@@ -101,7 +104,8 @@ def run_estimate(*, source, target, pair, out, preset, frame, points, iters, see
     save_fit(out, fit)
     line = (f"{out}: {elapsed:.2f} s, {len(p.pc1)} source rows, {fit.n_kept} of {len(fit.boxes)} boxes kept, "
             f"{int(fit.dynamic.sum())} dynamic rows, final loss {fit.final_loss:.4f}, preset {preset}"
-            + _ego_words(fit.info.get("ego")) + _capture_words(fit.info.get("capture")))
+            + _ego_words(fit.info.get("ego")) + _capture_words(fit.info.get("capture"))
+            + _next_words(fit.info.get("next_scan")))
     return line if metrics is None else line + "\n" + metrics_line(metrics, p.flow_kind)
 
 
@@ -120,6 +124,19 @@ def _capture_words(capture: dict | None) -> str:
     if not capture or not capture.get("boxes"):
         return ""
     return f", {capture['refitted']} of {capture['boxes']} fast boxes refitted with the capture times"
+
+
+def _next_words(report: dict | None) -> str:
+    """``, next scan: 2 slow movers (3 found, 1 contradicted by the pair)``: what the next-scan step did, when it ran."""
+    if not report or "found" not in report:
+        return ""
+    words = f", next scan: {report['kept']} slow mover{'s' if report['kept'] != 1 else ''}"
+    if report["found"] != report["kept"]:
+        words += f" ({report['found']} found against it"
+        words += f", {report['contradicted']} contradicted by the pair" if report.get("contradicted") else ""
+        words += f", {report['too_long']} too long to confirm" if report.get("too_long") else ""
+        words += ")"
+    return words
 
 
 def metrics_line(m: dict, flow_kind: str) -> str:

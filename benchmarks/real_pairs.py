@@ -4,6 +4,7 @@ with the Argoverse 2 challenge metric (mean dynamic normalised EPE per class, th
     .venv/bin/python benchmarks/real_pairs.py [--preset-av2 argoverse2] [--preset-kitti kitti]
         [--synthetic-seeds 10] [--urban-seeds 10] [--seed-offset 0] [--points 8192|all]
         [--only av2,icp,kitti94,kitti198,ddf,synthetic,urban,urban-spin] [--ego estimate|poses|poses-init]
+        [--next-scan]
 
 Protocol (printed with the table): the whole source scan goes in (ground included) and sfl fits
 its own ground; the flow is scored on |x| < 35 and |y| < 35 (sensor frame), not ground (the pair's
@@ -19,7 +20,9 @@ Argoverse 2 sweeps are. ``--points all`` fits on every non-ground row. ``--ego p
 pair's own ego motion (the AV2 challenge's convention: its ground truth and its ego compensation
 use the log's poses; on the KITTI pairs, whose flow is ego-only, it scores nothing). The last
 lines count false movers per case (scored rows that stand, moved more than 5 cm beyond the ego
-motion) and the moving vehicles found on the synthetic scenes.
+motion) and the moving vehicles found on the synthetic scenes. ``--next-scan`` gives the synthetic
+scenes' labeller the scan after the pair too (scan 3, everything moving on at its speed; the real
+pairs here have no third scan and are labelled as without it).
 """
 
 from __future__ import annotations
@@ -172,6 +175,8 @@ def main() -> None:
     ap.add_argument("--ego", default="estimate", choices=("estimate", "poses", "poses-init"),
                     help="what each pair's own ego_T is worth (estimate: ignored, the scans alone; poses: held, "
                          "the convention of the AV2 challenge, which hands methods the poses)")
+    ap.add_argument("--next-scan", action="store_true",
+                    help="give the synthetic scenes' labeller the scan after the pair (slow movers)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     only = set(args.only.split(","))
@@ -195,7 +200,11 @@ def main() -> None:
         kw = {"mask": mask, "dynamic": pair.dynamic, "classes": pair.classes, "ego_flow": ego}
         label, cfg = configs[preset]
         t = time.perf_counter()
-        fit = estimate(pair, cfg, pose_ego=None if args.ego == "estimate" else pair.ego_T)
+        nxt, nxt_ego = None, None
+        if sim is not None and args.next_scan:
+            nxt, nxt_ego = sim.next_scan(), np.linalg.inv(sim.layout.pose3) @ sim.layout.pose1
+        fit = estimate(pair, cfg, pose_ego=None if args.ego == "estimate" else pair.ego_T, next_scan=nxt,
+                       next_pose_ego=None if args.ego == "estimate" else nxt_ego)
         dt = time.perf_counter() - t
         times.append(dt)
         m = scene_flow_metrics(fit.flow, pair.flow, **kw)
@@ -232,6 +241,8 @@ def main() -> None:
 
     points = "" if args.points == "preset" else f", {args.points} points per scan"
     ego_words = "" if args.ego == "estimate" else f", ego {args.ego} (each pair's own ego_T)"
+    if args.next_scan:
+        ego_words += ", synthetic scenes with their next scan"
     print("protocol: whole source scan in; scored on |x|<35, |y|<35, non-ground (reference ground), "
           f"real second scan as target; EPE in metres{points}{ego_words}")
     if rows:

@@ -6,6 +6,7 @@
          -> optimise                            labeller.optimize.optimize_motion
          -> keep boxes, assign every row        labeller.keep.keep_boxes
          -> movers the boxes missed             labeller.movers.find_movers
+         -> slow movers, with the next scan     labeller.next_scan.next_scan_movers (when given one)
          -> moving boxes by capture time        labeller.capture.refit_with_capture_time
          -> polish ego on static rows           labeller.ego.polish_ego
          -> boxes' vertical rise, rigid flow    labeller.flow
@@ -16,7 +17,9 @@ defined for every row of the source file. With ``pose_ego`` (the ego motion the 
 give), ``config.ego_mode`` says what the pose is worth: ignored (``estimate``), held
 (``poses``: no initial search, the optimiser moves only the boxes, no polish) or the start of
 the estimate (``poses-init``); the fit's ``info["ego"]`` records the mode used and how far the
-final ego motion is from the pose.
+final ego motion is from the pose. With ``next_scan`` (the scan after the pair's target) the movers
+too slow for one interval to show are looked for over two; ``info["next_scan"]`` says what was
+found, kept, and contradicted by the pair.
 """
 
 from __future__ import annotations
@@ -40,12 +43,13 @@ from .labeller.fit import MotionFit
 from .labeller.flow import box_motion, box_transforms, ground_rises, rigid_flow, vertical_offsets
 from .labeller.keep import keep_boxes, lowest_rows
 from .labeller.movers import find_movers
+from .labeller.next_scan import next_scan_movers
 from .labeller.optimize import optimize_motion
 from .ops.boxes import bev_iou, grown_box
 from .ops.knn import NNIndex
 from .ops.so3 import is_rigid
 from .preprocess.pipeline import PreparedPair, preprocess
-from .types import ScanPair
+from .types import Scan, ScanPair
 
 # The steps import Open3D (normals, pieces) and scipy's trees and graphs lazily, so that reading
 # files or scoring stays light. A fit needs them all: importing them with this module (about
@@ -86,6 +90,8 @@ def estimate(
     step_every: int = 10,
     prepared: PreparedPair | None = None,
     pose_ego: np.ndarray | None = None,
+    next_scan: Scan | None = None,
+    next_pose_ego: np.ndarray | None = None,
 ) -> MotionFit:
     """Fit boxes and motions to ``pair`` and return the flow of every row of ``pair.pc1``.
 
@@ -97,6 +103,10 @@ def estimate(
     pose_ego: (4,4) the ego motion the pair's poses give (source -> target, ``inv(pose2) @
     pose1``), or None; used as ``config.ego_mode`` says (module docstring). Without it every mode
     estimates, and ``info["ego"]["note"]`` says so.
+    next_scan: optional, the scan one interval after ``pair.pc2`` (its own sensor frame): movers
+    too slow for one interval to show are looked for against it (:mod:`sfl_core.labeller.next_scan`,
+    ``info["next_scan"]`` says what it found). next_pose_ego: (4,4) source -> next scan from the
+    poses (``inv(pose3) @ pose1``), used as ``pose_ego`` is.
     The fit's ``ground1`` is the preprocessing's ground mask of the source, (N,) bool over every
     row of ``pair.pc1``, so callers need not preprocess the pair again to read it.
     """
@@ -216,19 +226,27 @@ def estimate(
             counts[k] += len(rows)
             tight[k] = grown_box(tight[k], pair.pc1[rows])
         if found.n:
-            for j, rows in enumerate(found.rows):
-                point_box[rows] = len(tight) + j
-            # A mover's lowest rows (bumpers, tyres, feet) move with it, as a kept box's do.
-            low = lowest_rows(pair.pc1, finite & (point_box < 0), ground1, found.boxes,
-                              margin=cfg.keep.assign_margin, reach=cfg.keep.ground_reach)
-            point_box[low >= 0] = len(tight) + low[low >= 0]
-            tight = np.concatenate([tight, found.boxes])
-            kept = np.concatenate([kept, np.ones(found.n, bool)])
-            counts = np.concatenate([counts, np.bincount(low[low >= 0], minlength=found.n)
-                                     + [len(r) for r in found.rows]]).astype(np.int64)
-            box_T = np.concatenate([box_T, box_transforms(res.ego_T, found.boxes, found.motion)])
-            motion_prob = np.concatenate([motion_prob, np.full(found.n, cfg.movers.motion_prob)])
+            tight, kept, counts, box_T, motion_prob = _add_movers(
+                pair, cfg, res.ego_T, found, finite, ground1, point_box, tight, kept, counts, box_T, motion_prob)
     timings["movers"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    next_report: dict[str, Any] = {"skipped": "no next scan given"}
+    if next_scan is not None and cfg.movers.enabled:
+        valid2 = pair.valid2 & np.isfinite(pair.pc2).all(axis=1)
+        static = inside & (point_box < 0)
+        if not cfg.polish.with_ground:
+            static &= ~ground1
+        later = next_scan_movers(
+            pair, next_scan, cfg, ego_T=res.ego_T, free=prep.crop1 & ~ground1 & finite & (point_box < 0),
+            static=static, ground1=ground1, points2=pair.pc2[prep.crop2 & ~prep.ground2 & valid2],
+            mode=mode, pose_ego=next_pose_ego)
+        next_report = later.report
+        n_movers += later.n
+        if later.n:
+            tight, kept, counts, box_T, motion_prob = _add_movers(
+                pair, cfg, res.ego_T, later, finite, ground1, point_box, tight, kept, counts, box_T, motion_prob)
+    timings["next_scan"] = time.perf_counter() - t
 
     t = time.perf_counter()
     box_T, capture_report = _capture_step(pair, prep, cfg, res.ego_T, tight, box_T, kept, point_box)
@@ -281,9 +299,27 @@ def estimate(
             "iterations": res.iterations,
             "alpha": res.alpha, "terms": res.terms, "ego_init": ego_report, "polish": polish_report,
             "ground_z": ground_z, "preprocess_timings": dict(prep.timings), "software": FIT_SOFTWARE,
-            "ego": ego_info, "capture": capture_report,
+            "ego": ego_info, "capture": capture_report, "next_scan": next_report,
         },
     )
+
+
+def _add_movers(pair: ScanPair, cfg: LabellerConfig, ego_T: np.ndarray, found, finite: np.ndarray, ground1: np.ndarray,
+                point_box: np.ndarray, tight: np.ndarray, kept: np.ndarray, counts: np.ndarray, box_T: np.ndarray,
+                motion_prob: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The fit's boxes with ``found``'s movers (``boxes``, ``motion``, ``rows``) appended:
+    ``(tight, kept, counts, box_T, motion_prob)``; ``point_box`` gives their rows (in place),
+    and a mover's lowest rows (bumpers, tyres, feet) move with it, as a kept box's do."""
+    for j, rows in enumerate(found.rows):
+        point_box[rows] = len(tight) + j
+    low = lowest_rows(pair.pc1, finite & (point_box < 0), ground1, found.boxes,
+                      margin=cfg.keep.assign_margin, reach=cfg.keep.ground_reach)
+    point_box[low >= 0] = len(tight) + low[low >= 0]
+    counts = np.concatenate([counts, np.bincount(low[low >= 0], minlength=found.n)
+                             + [len(r) for r in found.rows]]).astype(np.int64)
+    return (np.concatenate([tight, found.boxes]), np.concatenate([kept, np.ones(found.n, bool)]), counts,
+            np.concatenate([box_T, box_transforms(ego_T, found.boxes, found.motion)]),
+            np.concatenate([motion_prob, np.full(found.n, cfg.movers.motion_prob)]))
 
 
 def _capture_step(pair: ScanPair, prep: PreparedPair, cfg: LabellerConfig, ego_T: np.ndarray, boxes: np.ndarray,

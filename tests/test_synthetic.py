@@ -378,8 +378,8 @@ def test_bad_input_is_refused_with_a_sentence(tiny_pairs):
         SceneConfig(vehicle_speed=(10.0, 3.0))
     with pytest.raises(ValueError, match=r"points must have shape \(P, 3\)"):
         tiny_pairs[0].surface_distance(np.zeros((4, 2)))
-    with pytest.raises(ValueError, match="time must be 1 or 2"):
-        tiny_pairs[0].surface_distance(np.zeros((4, 3)), time=3)
+    with pytest.raises(ValueError, match="time must be 1, 2 or 3"):
+        tiny_pairs[0].surface_distance(np.zeros((4, 3)), time=4)
     crowded = dataclasses.replace(TINY, n_vehicles=(60, 60), n_moving=(0, 0), object_range=10.0)
     with pytest.raises(ValueError, match="could not place"):
         draw_scene(crowded, seed=0)

@@ -531,6 +531,28 @@ class MoversConfig:
 
 
 @dataclass(frozen=True)
+class NextScanConfig:
+    """Movers found against the scan after the pair, when one is given
+    (:mod:`sfl_core.labeller.next_scan`): a car creeping at 1 m/s moves 0.1 m between two scans,
+    about what their sampling hides; over two intervals it moves 0.2 m."""
+
+    enabled: bool = True
+    """Run the step when ``estimate`` is given a next scan (without one it is skipped and the
+    fit says so)."""
+    max_misfit: float = 0.0
+    """A mover found against the next scan is kept only when half its motion (the same speed
+    over one interval) fits its rows to the pair's target scan at most this much worse (mean
+    truncated distance, m) than standing does: the pair must not contradict it."""
+    max_length: float = 1.2
+    """Only objects whose footprint is shorter than this on both sides (m: pedestrians, cyclists
+    seen end-on) are taken from the next scan. Along a longer face the rows' pattern moves with
+    the sensor: where a lidar ring cuts a face that runs along the ego's travel moves with the
+    ego, by the same step every interval, so the next scan repeats the pair's artefact instead of
+    checking it (measured on ``urban``: parts of two parked cars' sides, 1.6 and 2.6 m long, fitted
+    a shift along themselves in both intervals, one of them better by 0.06 m in the pair)."""
+
+
+@dataclass(frozen=True)
 class LabellerConfig:
     """Everything ``estimate`` needs, step by step."""
 
@@ -552,6 +574,8 @@ class LabellerConfig:
     """The full-resolution pass for the movers the optimisation left."""
     capture: CaptureConfig = field(default_factory=CaptureConfig)
     """The moving boxes refitted with each row's capture time, when the scans have one."""
+    next_scan: NextScanConfig = field(default_factory=NextScanConfig)
+    """Slow movers found against the scan after the pair, when one is given."""
     ego_mode: EgoMode = "poses-init"
     """Where the ego motion comes from when the pair has a pose ego motion (from the scans'
     poses, or a pair file's ``ego_T``; ``pose_ego`` of :func:`sfl_core.pipeline.estimate`):
@@ -593,6 +617,7 @@ class LabellerConfig:
             "polish": build(PolishConfig, d.pop("polish", {})),
             "movers": build(MoversConfig, d.pop("movers", {})),
             "capture": build(CaptureConfig, d.pop("capture", {})),
+            "next_scan": build(NextScanConfig, d.pop("next_scan", {})),
         }
         seeds = d.pop("seeds", True)
         ego_mode = d.pop("ego_mode", LabellerConfig.ego_mode)

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..frames import apply_transform
 from ..metrics.classes import AV2_CATEGORIES, AV2_CATEGORY_IDS
-from ..types import ScanPair
+from ..types import Scan, ScanPair
 from .lidar import KIND_BOX, KIND_GROUND, LidarModel, LidarScan, Surfaces, scan
 
 CLASS_BACKGROUND = AV2_CATEGORY_IDS["BACKGROUND"]
@@ -312,6 +312,8 @@ class SceneLayout:
     ego_speed (m/s), ego_yaw_rate (rad/s), dt (s).
     lane_lines: (L,2) float64 painted lines ``[y, dashed]`` (world y; dashed 1.0 or solid 0.0).
     curb: (2,) float64 world y of the right (y < 0) and left curbs.
+    boxes3 / pose3: the objects and the sensor one more ``dt`` on (scan 3, the scan after the
+    pair; every object and the ego keep their speed and yaw rate), for :func:`simulate_next_scan`.
     """
 
     ground: np.ndarray
@@ -333,6 +335,8 @@ class SceneLayout:
     dt: float
     lane_lines: np.ndarray
     curb: np.ndarray
+    boxes3: np.ndarray
+    pose3: np.ndarray
 
     @property
     def n_objects(self) -> int:
@@ -341,24 +345,24 @@ class SceneLayout:
 
     @staticmethod
     def _time(time) -> int:
-        if isinstance(time, bool) or time not in (1, 2):
-            raise ValueError(f"time must be 1 or 2, got {time!r}")
+        if isinstance(time, bool) or time not in (1, 2, 3):
+            raise ValueError(f"time must be 1, 2 or 3, got {time!r}")
         return int(time)
 
-    def pose(self, time: Literal[1, 2]) -> np.ndarray:
-        """``T_world_sensor`` (4,4) float64 at scan ``time`` (1 or 2)."""
-        return self.pose1 if self._time(time) == 1 else self.pose2
+    def pose(self, time: Literal[1, 2, 3]) -> np.ndarray:
+        """``T_world_sensor`` (4,4) float64 at scan ``time`` (1, 2 or 3)."""
+        return (self.pose1, self.pose2, self.pose3)[self._time(time) - 1]
 
-    def object_boxes(self, time: Literal[1, 2], *, frame: Literal["world", "sensor"] = "sensor") -> np.ndarray:
+    def object_boxes(self, time: Literal[1, 2, 3], *, frame: Literal["world", "sensor"] = "sensor") -> np.ndarray:
         """Object boxes (K,7) float64 at scan ``time``, in the world frame or that scan's sensor frame."""
-        boxes = self.boxes1 if self._time(time) == 1 else self.boxes2
+        boxes = (self.boxes1, self.boxes2, self.boxes3)[self._time(time) - 1]
         if frame == "world":
             return boxes.copy()
         if frame != "sensor":
             raise ValueError(f"frame must be 'world' or 'sensor', got {frame!r}")
         return _boxes_to_sensor(boxes, self.pose(time))
 
-    def surfaces(self, time: Literal[1, 2]) -> Surfaces:
+    def surfaces(self, time: Literal[1, 2, 3]) -> Surfaces:
         """Every shape of the scene at scan ``time`` in that scan's sensor frame.
 
         Box rows 0..K-1 are the objects (row = instance id), the buildings follow.
@@ -426,6 +430,8 @@ def draw_scene(config: SceneConfig | str = "default", *, seed: int = 0) -> Scene
     pose1 = _yaw_pose(0.0, ego_y, ground_z(0.0, ego_y) + h, ego_yaw)
     x2, y2, yaw2 = _arc(0.0, ego_y, ego_yaw, ego_speed, ego_yaw_rate, dt)
     pose2 = _yaw_pose(x2, y2, ground_z(x2, y2) + h, yaw2)
+    x3, y3, yaw3 = _arc(x2, y2, yaw2, ego_speed, ego_yaw_rate, dt)
+    pose3 = _yaw_pose(x3, y3, ground_z(x3, y3) + h, yaw3)
 
     # Buildings and poles on both sides.
     curb = np.array([-half_drive, half_drive])
@@ -546,6 +552,8 @@ def draw_scene(config: SceneConfig | str = "default", *, seed: int = 0) -> Scene
     boxes1 = np.stack([x, y, ground_z(x, y) + hh / 2, l, w, hh, _wrap(yaw)], axis=1)
     x_e, y_e, yaw_e = ends.T
     boxes2 = np.stack([x_e, y_e, ground_z(x_e, y_e) + hh / 2, l, w, hh, _wrap(yaw_e)], axis=1)
+    x_n, y_n, yaw_n = np.array([_arc(*args, dt) for args in zip(x_e, y_e, yaw_e, speed, yaw_rate)]).reshape(-1, 3).T
+    boxes3 = np.stack([x_n, y_n, ground_z(x_n, y_n) + hh / 2, l, w, hh, _wrap(yaw_n)], axis=1)
     return SceneLayout(
         ground=ground, grade=np.array([gx, gy]),
         buildings=np.array(buildings, dtype=np.float64).reshape(-1, 7),
@@ -553,7 +561,7 @@ def draw_scene(config: SceneConfig | str = "default", *, seed: int = 0) -> Scene
         poles=poles_arr, boxes1=boxes1, boxes2=boxes2,
         classes=cls.astype(np.int32), moving=speed > 0, speeds=speed, yaw_rates=yaw_rate, reflectivity=refl,
         pose1=pose1, pose2=pose2, ego_speed=float(ego_speed), ego_yaw_rate=float(ego_yaw_rate), dt=float(dt),
-        lane_lines=np.array(lines, dtype=np.float64), curb=curb,
+        lane_lines=np.array(lines, dtype=np.float64), curb=curb, boxes3=boxes3, pose3=pose3,
     )
 
 
@@ -600,7 +608,28 @@ class SyntheticPair:
         """(4,4) float64 sensor-1 to sensor-2 transform (``pair.ego_T``)."""
         return self.pair.ego_T
 
-    def surface_distance(self, points, *, time: Literal[1, 2] = 2) -> np.ndarray:
+    def next_scan(self) -> Scan:
+        """The scan after the pair (scan 3, ``config.dt`` after scan 2), every object and the ego
+        moving on at their constant speed and yaw rate; deterministic for the seed.
+
+        Returns a :class:`~sfl_core.types.Scan`, sensor frame 3 (lidar frame, z up), timestamp
+        ``2 dt``, capture times when the config's lidars spin. The third scan of a sequence, as
+        ``estimate(..., next_scan=)`` takes it; its pose is ``layout.pose3``.
+        """
+        cfg, layout = self.config, self.layout
+        rng = _stream(self.seed, 3)
+        hits = scan(cfg.lidar, layout.surfaces(3), rng)
+        intensity = _intensity(layout, hits, 3, rng)
+        points, time = hits.points, None
+        if cfg.spin_period > 0:
+            inst, _ = _labels(hits, layout)
+            points, time = _smear(hits, inst, layout, cfg, layout.pose3)
+        points = np.asarray(points, dtype=np.float32)
+        return Scan(points=points, valid=np.isfinite(points).all(axis=1), intensity=intensity,
+                    path="", frame="lidar", timestamp=2.0 * float(cfg.dt), time=time,
+                    notes=(f"synthetic {cfg.name} scene, seed {self.seed}: scan 3",))
+
+    def surface_distance(self, points, *, time: Literal[1, 2, 3] = 2) -> np.ndarray:
         """Exact distance ``(P,) float64`` from ``points (P,3)`` (sensor frame of scan ``time``) to the nearest scene surface.
 
         Surfaces at that time: the ground plane, the buildings, the poles and every object at its
@@ -609,7 +638,7 @@ class SyntheticPair:
         return self.layout.surfaces(time).distance(points)
 
 
-def _intensity(layout: SceneLayout, hits: LidarScan, time: Literal[1, 2], rng: np.random.Generator) -> np.ndarray:
+def _intensity(layout: SceneLayout, hits: LidarScan, time: Literal[1, 2, 3], rng: np.random.Generator) -> np.ndarray:
     """Plausible intensities (N,) float32 in [0, 1]: a constant per material or object plus noise.
 
     Ground: asphalt 0.08, painted lines 0.7 (dashed lines in 3 m of every 9 m), sidewalks 0.25.
