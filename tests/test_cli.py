@@ -214,6 +214,13 @@ def test_estimate_bad_input(tmp_path):
     assert res.exit_code == 2 and "SOURCE and TARGET" in res.output
     res = runner.invoke(app, ["estimate", str(src), str(tgt), "--out", str(tmp_path / "o.npz"), "--preset", "moon"])
     assert res.exit_code == 2 and "unknown labeller preset 'moon'" in res.output
+    # A missing scan, the next scan included, is named with the problem in one sentence.
+    for args in ([str(tmp_path / "gone.bin"), str(tgt)], [str(src), str(tgt), "--next", str(tmp_path / "gone.bin")]):
+        res = runner.invoke(app, ["estimate", *args, "--out", str(tmp_path / "o.npz")])
+        assert res.exit_code == 2 and f"{tmp_path / 'gone.bin'}: scan file does not exist" in res.output
+        assert "Errno" not in res.output
+    res = runner.invoke(app, ["estimate", str(src), str(tgt), "--next", str(bad), "--out", str(tmp_path / "o.npz")])
+    assert res.exit_code == 2 and "bad.bin" in res.output and "Traceback" not in res.output
 
 
 def test_estimate_picks_its_preset_from_the_input_format(tmp_path):

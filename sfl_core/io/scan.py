@@ -112,9 +112,8 @@ def check_scan_file(path: str | os.PathLike) -> Path:
     """
     p = Path(path)
     if not p.exists():
-        err = FileNotFoundError(f"{p}: scan file does not exist")
-        err.filename = str(p)
-        raise err
+        # One argument only: an OSError given a filename but no errno prints "[Errno None] None: ...".
+        raise FileNotFoundError(f"{p}: scan file does not exist")
     if p.is_dir():
         raise ScanFormatError(p, "is a directory, not a scan file")
     return p
