@@ -89,6 +89,7 @@ def label_project(
     on_progress: Callable[[dict], None] | None = None,
     limit: int | None = None,
     ego_mode: str | None = None,
+    next_scan: bool = True,
 ) -> LabelReport:
     """Label the pending pairs of ``store`` (or ``pair_ids``; ``redo`` relabels labelled ones too).
 
@@ -101,7 +102,9 @@ def label_project(
     started, the clock of the report's ``seconds``) and once at the start with ``pair_id`` None. limit: label at most this many of
     them (the lowest ids first); the report's ``left`` counts the rest. ego_mode: ``estimate``,
     ``poses`` or ``poses-init`` (None: the preset's, ``poses-init``); a pair without poses is
-    estimated whatever the mode (:func:`app.labelling.label_pair`).
+    estimated whatever the mode (:func:`app.labelling.label_pair`). next_scan: give each pair the
+    scan after its target when the store has it (a sequence's next frame), against which slow
+    movers are looked for (about 2 s more per pair); False labels from the pair alone.
 
     A failed pair is recorded and the batch goes on. Disk-full or permission failures stop the
     run (raised as :class:`DiskFullError` / :class:`StorePermissionError` after the pairs in flight
@@ -118,7 +121,7 @@ def label_project(
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
         raise InvalidArgument(f"--limit must be a positive integer, got {limit!r}")
     params = {"preset": preset, "workers": workers, "pairs": pair_ids, "redo": redo, "engine": engine, "limit": limit,
-              "ego_mode": ego_mode, "scheduler": scheduler if isinstance(scheduler, str) else None, "threads": threads}
+              "ego_mode": ego_mode, "next_scan": bool(next_scan), "scheduler": scheduler if isinstance(scheduler, str) else None, "threads": threads}
     report = LabelReport(project=store.name, job_id=None, engine=engine, workers=workers)
     job = store.jobs.start("label", params)
     report.job_id = job_id = job["id"]
@@ -137,7 +140,8 @@ def label_project(
         report.workers = handle.slots
         clean = False
         try:
-            _drive(store, handle, job_id, todo, preset, threads, report, on_progress, ego_mode, t0=t0)
+            _drive(store, handle, job_id, todo, preset, threads, report, on_progress, ego_mode, t0=t0,
+                   next_scan=next_scan)
             clean = True
         finally:
             handle.close(wait=clean)
@@ -157,7 +161,7 @@ def label_project(
 
 def _drive(store: Store, handle: ExecutorHandle, job_id: int, todo: list[int], preset: str | None,
            threads: int, report: LabelReport, on_progress, ego_mode: str | None = None, *,
-           t0: float | None = None) -> None:
+           t0: float | None = None, next_scan: bool = True) -> None:
     t0 = time.perf_counter() if t0 is None else t0
 
     def progress(pair_id=None, ok=None, error=None, seconds=None):
@@ -183,7 +187,7 @@ def _drive(store: Store, handle: ExecutorHandle, job_id: int, todo: list[int], p
                 pid = queue.popleft()
                 source = store.pairs.source(pid)
                 fit = store.fits.begin(pid, job_id=job_id, preset=preset or source.preset)
-                task = LabelTask.for_fit(store, fit, source, threads=threads, ego_mode=ego_mode)
+                task = LabelTask.for_fit(store, fit, source, threads=threads, ego_mode=ego_mode, next_scan=next_scan)
                 inflight[_submit(handle, task)] = (pid, fit["id"])
             if not inflight:
                 break

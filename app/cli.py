@@ -289,6 +289,8 @@ def label(
     ego: str = typer.Option("poses-init", "--ego", help="Ego motion: estimate (from the scans alone), poses (the "
                             "poses' ego motion, held fixed) or poses-init (the poses' refined by the labeller); "
                             "a pair without poses falls back to estimate."),
+    next_scan: bool = typer.Option(True, "--next-scan/--no-next-scan", help="Give each pair of a sequence the scan "
+                                   "after its target, against which slow pedestrians are looked for (about 2 s more per pair)."),
     as_json: bool = typer.Option(False, "--json", help="Print the run report as JSON (no progress bar)."),
 ) -> None:
     """Auto-label the pending pairs of PROJECT in parallel; failures are recorded, the batch goes on."""
@@ -319,7 +321,7 @@ def label(
 
             report = label_project(store, preset=preset, workers=workers, pair_ids=ids, redo=redo, engine=engine,
                                    scheduler=scheduler, threads=threads, on_progress=on_progress, limit=limit,
-                                   ego_mode=ego)
+                                   ego_mode=ego, next_scan=next_scan)
     except KeyboardInterrupt:
         _fail("interrupted; finished pairs are kept, rerun `sfl label` to resume", 130, as_json=as_json)
     finally:

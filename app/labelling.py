@@ -7,7 +7,8 @@
 see :mod:`app.batch`), the web tool's "Re-optimise" and "auto-label pending", and the demo. It
 reads the pair (:func:`app.pair_io.read_pair`, checksums verified), takes the ego motion its
 poses give (:func:`pose_ego_motion`: the two frames' poses, else the pair file's ``ego_T``), fits
-it (:func:`sfl_core.pipeline.estimate`, in the task's ego mode), flags a large disagreement
+it (:func:`sfl_core.pipeline.estimate`, in the task's ego mode, with the sequence's next scan
+when the store has it: slow pedestrians show over two intervals), flags a large disagreement
 between the poses and the fit's ego motion for review (:func:`ego_flag`), scores the fit
 (:func:`sfl_core.quality.label_quality`, and every scene-flow metric against ground truth when
 the pair has it), writes the fit files atomically and returns a small :class:`PairResult`. It
@@ -28,9 +29,9 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
-from app.errors import InvalidArgument, is_disk_full, is_permission_denied
+from app.errors import FileChanged, InvalidArgument, is_disk_full, is_permission_denied
 from app.pair_io import read_pair, write_fit_files
-from app.store import PairSource, software_version
+from app.store import FrameSource, PairSource, software_version
 
 EGO_FLAG_DT_M = 0.1
 """A fit whose ego translation differs from the poses' by more than this (m) is flagged for review.
@@ -64,6 +65,9 @@ class LabelTask:
     setting); verify: check the scans' checksums first. ego_mode: ``estimate``, ``poses`` or
     ``poses-init`` (None = the preset's, ``poses-init``); poses: the two frames' poses from the
     store (16 numbers each, row-major ``T_world_sensor``, None where a frame has none).
+    next_frame / next_pose: the scan after the target in the pair's sequence and its pose (see
+    :meth:`app.store.PairTable.next_frame`), against which slow movers are looked for
+    (:mod:`sfl_core.labeller.next_scan`); None: labelled from the pair alone.
     """
 
     source: PairSource
@@ -76,16 +80,23 @@ class LabelTask:
     verify: bool = True
     ego_mode: str | None = None
     poses: tuple[tuple[float, ...] | None, tuple[float, ...] | None] = (None, None)
+    next_frame: FrameSource | None = None
+    next_pose: tuple[float, ...] | None = None
 
     @classmethod
-    def for_fit(cls, store, fit: dict, source: PairSource, **options: Any) -> "LabelTask":
+    def for_fit(cls, store, fit: dict, source: PairSource, *, next_scan: bool = True,
+                **options: Any) -> "LabelTask":
         """The task of fit row ``fit`` (from :meth:`app.store.FitTable.begin`) of ``store``, whose
-        pair is ``source``; the frames' poses come from the store."""
+        pair is ``source``; the frames' poses come from the store, and so does the sequence's next
+        scan (unless ``next_scan`` is False)."""
         poses = tuple(None if p is None else tuple(float(v) for v in p)
                       for p in store.frames.poses_of_pair(source.pair_id))
+        nxt = store.pairs.next_frame(source.pair_id) if next_scan else None
         return cls(source=source, fit_id=int(fit["id"]), preset=fit["preset"],
                    fit_path=str(store.project_file(fit["path"]).resolve()),
-                   ground_path=str(store.project_file(fit["ground_path"]).resolve()), poses=poses, **options)
+                   ground_path=str(store.project_file(fit["ground_path"]).resolve()), poses=poses,
+                   next_frame=None if nxt is None else nxt[0],
+                   next_pose=None if nxt is None or nxt[1] is None else tuple(float(v) for v in nxt[1]), **options)
 
 
 @dataclass(frozen=True)
@@ -175,6 +186,27 @@ def pose_ego_motion(poses, pair) -> tuple[Any, str | None]:
     return None, None
 
 
+def _next_scan(task: LabelTask) -> tuple[Any, Any, str | None]:
+    """``(scan, source -> scan ego motion from the poses or None, why it was not read or None)``
+    of the task's next scan; ``(None, None, None)`` without one. An unreadable next scan does
+    not fail the pair: it is labelled from the pair alone and the fit says why."""
+    import numpy as np
+
+    from app.pair_io import read_frame
+    from sfl_core.io.poses import relative_transform
+
+    if task.next_frame is None:
+        return None, None, None
+    try:
+        scan = read_frame(task.next_frame, verify=task.verify)
+    except (ValueError, OSError, FileChanged) as exc:
+        return None, None, f"the next scan could not be read: {exc}"
+    ego = None
+    if task.poses[0] is not None and task.next_pose is not None and len(task.poses[0]) == len(task.next_pose) == 16:
+        ego = relative_transform(*(np.asarray(p, dtype=np.float64).reshape(4, 4) for p in (task.poses[0], task.next_pose)))
+    return scan, ego, None
+
+
 def ego_flag(dt_m: float | None, drot_deg: float | None, source: str | None) -> str | None:
     """One sentence when the fit's ego motion and the poses' disagree by more than
     :data:`EGO_FLAG_DT_M` or :data:`EGO_FLAG_DROT_DEG` (the pair needs a reviewer's look), else None."""
@@ -256,9 +288,14 @@ def label_pair(task: LabelTask, *, on_step: Callable[[dict], None] | None = None
             cfg = replace(cfg, ego_mode=task.ego_mode)
         config = cfg.to_dict()
         pose_ego, pose_source = pose_ego_motion(task.poses, pair)
-        fit = estimate(pair, cfg, on_step=on_step, step_every=step_every, pose_ego=pose_ego)
+        later, later_ego, unread = _next_scan(task)
+        fit = estimate(pair, cfg, on_step=on_step, step_every=step_every, pose_ego=pose_ego, next_scan=later,
+                       next_pose_ego=later_ego)
         ego = dict(fit.info.get("ego", {}), pose_source=pose_source)
-        fit = replace(fit, info=dict(fit.info, ego=ego))
+        info = dict(fit.info, ego=ego)
+        if unread:
+            info["next_scan"] = {"skipped": unread}
+        fit = replace(fit, info=info)
         report = label_quality(pair.pc1, fit, pair.pc2, ground=fit.ground1)
         metrics = fit_metrics(pair, fit)
         stage = "write"

@@ -3,7 +3,8 @@
 - :func:`file_checksum`, :func:`folder_fingerprint`, :func:`checksum`: what the importer records
   and every later reader verifies.
 - :func:`read_pair`: a :class:`~app.store.PairSource` (what the store knows about a pair) -> the
-  lidar-frame :class:`sfl_core.types.ScanPair`, scans checked against their checksums.
+  lidar-frame :class:`sfl_core.types.ScanPair`, scans checked against their checksums;
+  :func:`read_frame` one scan the same way (a pair's next scan).
 - :func:`write_fit_files` / :func:`read_fit_files`: a fit (``.npz`` + ``.json``) and its ground
   mask (``.ground.npz``), written atomically and read back checked against the scan.
 
@@ -69,10 +70,7 @@ def read_pair(source: PairSource, *, verify: bool = True):
     else:
         checks = [(f.path, f) for f in source.frames]  # scan files (an AV2 log's pair: its two sweeps)
     for path, frame in checks:
-        if not os.path.exists(path):
-            raise FileNotFoundError(f"scan file {path} is missing (moved or deleted since it was imported)")
-        if verify and checksum(path) != frame.checksum:
-            raise FileChanged(f"{path} changed since it was imported (checksum differs); run `sfl import` again")
+        _check_file(path, frame.checksum, verify)
 
     def read(path, fn):
         try:
@@ -89,6 +87,28 @@ def read_pair(source: PairSource, *, verify: bool = True):
     scan1 = read(f1.path, lambda: load_frame(f1.path, format=f1.format, key=f1.key or None))
     scan2 = read(f2.path, lambda: load_frame(f2.path, format=f2.format, key=f2.key or None))
     return ScanPair.from_scans(scan1, scan2, name=source.name)
+
+
+def _check_file(path: str, recorded: str, verify: bool) -> None:
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"scan file {path} is missing (moved or deleted since it was imported)")
+    if verify and checksum(path) != recorded:
+        raise FileChanged(f"{path} changed since it was imported (checksum differs); run `sfl import` again")
+
+
+def read_frame(frame, *, verify: bool = True):
+    """Read one registered scan (a :class:`~app.store.FrameSource`) as a lidar-frame
+    :class:`sfl_core.types.Scan`, checked as :func:`read_pair` checks a pair's (same errors)."""
+    from sfl_core.errors import ScanFormatError
+    from sfl_core.io.sequence import load_frame
+
+    _check_file(frame.path, frame.checksum, verify)
+    try:
+        return load_frame(frame.path, format=frame.format, key=frame.key or None)
+    except (ValueError, OSError):
+        raise
+    except Exception as exc:
+        raise ScanFormatError(frame.path, f"is unreadable ({type(exc).__name__}: {exc})") from None
 
 
 def write_fit_files(fit, fit_path: str | Path, ground_path: str | Path) -> str:

@@ -4,6 +4,7 @@ synthetic scenes' third scan that measures them."""
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -133,3 +134,87 @@ def test_a_slow_pedestrian_beside_the_sensor_is_found_with_the_next_scan():
     fit = estimate(sim.pair, cfg, next_scan=sim.next_scan())
     err = float(np.linalg.norm(fit.flow[rows] - sim.pair.flow[rows], axis=1).mean())
     assert fit.info["next_scan"]["kept"] >= 1 and err < 0.3 * whole
+
+
+@pytest.fixture(scope="module")
+def three_frames(tmp_path_factory):
+    """A KITTI-style sequence folder of three consecutive synthetic scans (frames 10, 11, 12)."""
+    from sfl_core.synthetic import simulate_pair
+
+    sim = simulate_pair("tiny", seed=2)
+    root = tmp_path_factory.mktemp("seq")
+    velo = root / "velodyne"
+    velo.mkdir()
+    for name, pts in (("000010.bin", sim.pair.pc1), ("000011.bin", sim.pair.pc2), ("000012.bin", sim.next_scan().points)):
+        np.column_stack([pts, np.zeros(len(pts), np.float32)]).astype(np.float32).tofile(velo / name)
+    return root
+
+
+def _store(tmp_path, three_frames):
+    from app.importer import import_source
+    from app.store import Store
+
+    store = Store.create(tmp_path / "p")
+    import_source(store, three_frames, "kitti", preset="fast")
+    return store
+
+
+def test_the_store_knows_each_pairs_next_scan(tmp_path, three_frames):
+    store = _store(tmp_path, three_frames)
+    first, last = (r["id"] for r in store.pairs.select())
+    frame, pose = store.pairs.next_frame(first)
+    assert frame.path.endswith("000012.bin") and frame.key == "" and frame.checksum.startswith("sha256:")
+    assert pose is None  # the folder has no poses
+    assert store.pairs.next_frame(last) is None  # the sequence ends there
+    store.close()
+
+
+def test_labelling_a_sequence_uses_the_next_scan_and_survives_losing_it(tmp_path, three_frames):
+    import shutil
+
+    from app.labelling import LabelTask, label_pair
+    from sfl_core.labeller.fit import load_fit
+
+    three_frames = Path(shutil.copytree(three_frames, tmp_path / "seq"))  # this test changes a scan
+    store = _store(tmp_path, three_frames)
+    first = store.pairs.select()[0]["id"]
+
+    def run(**options):
+        fit = store.fits.begin(first, job_id=None, preset="fast")
+        task = LabelTask.for_fit(store, fit, store.pairs.source(first), **options)
+        result = label_pair(task)
+        store.fits.finish(fit["id"], result.to_dict())
+        assert result.ok, result.error
+        return task, load_fit(task.fit_path).info["next_scan"]
+
+    task, report = run()
+    assert task.next_frame is not None and "found" in report and "kept" in report
+    _, report = run(next_scan=False)
+    assert report == {"skipped": "no next scan given"}
+    # The next scan changed on disk: the pair is still labelled, from itself alone, and the fit says why.
+    (three_frames / "velodyne" / "000012.bin").write_bytes(b"\x00" * 32)
+    _, report = run()
+    assert "next scan could not be read" in report["skipped"] and "changed since it was imported" in report["skipped"]
+    store.close()
+
+
+def test_sfl_label_gives_a_sequence_its_next_scan_unless_told_not_to(tmp_path, three_frames):
+    from typer.testing import CliRunner
+
+    from app.cli import app
+    from sfl_core.labeller.fit import load_fit
+
+    store = _store(tmp_path, three_frames)
+    root = store.root
+    store.close()
+    runner = CliRunner()
+    res = runner.invoke(app, ["label", str(root), "--engine", "inline", "--no-next-scan", "--json"])
+    assert res.exit_code == 0, res.output
+    from app.store import Store
+
+    with Store.open(root) as store:
+        fits = [store.fits.get(r["fit_id"]) for r in store.pairs.select()]
+        reports = [load_fit(store.project_file(f["path"])).info["next_scan"] for f in fits]
+        job = store.jobs.get(store.fits.get(fits[0]["id"])["job_id"])
+    assert reports == [{"skipped": "no next scan given"}] * 2
+    assert job["params"]["next_scan"] is False

@@ -8,7 +8,7 @@ from typing import Iterable
 
 from app.errors import InvalidArgument, PairNotFound, some_ids
 
-from .base import Table, finite_or_none, json_ready, placeholders, sql_in, utc_now
+from .base import Table, finite_or_none, from_json, json_ready, placeholders, sql_in, utc_now
 from .schema import GT_FLOW_KINDS, PAIR_STATUSES
 
 PENDING_STATUSES: tuple[str, ...] = ("new", "failed")
@@ -332,6 +332,21 @@ class PairTable(Table):
             pair_path=row["pair_path"], pair_format=row["pair_format"],
             frames=tuple(FrameSource(f["path"], f["key"], f["format"], f["checksum"]) for f in frames),
         )
+
+    def next_frame(self, pair_id: int) -> tuple[FrameSource, list[float] | None] | None:
+        """``(frame, pose)`` of the scan after pair ``pair_id``'s target in its sequence (the frame
+        of the same import one step of the pair on: frame index ``2 * i2 - i1``), its pose (16
+        numbers row-major ``T_world_sensor``) or None; None when the pair is a pair file, its
+        frames have no index, or the sequence has no such frame in the store."""
+        row = self._one(
+            "SELECT f3.path, f3.key, f3.format, f3.checksum, f3.pose FROM pairs p "
+            "JOIN frames f1 ON f1.id = p.frame1_id JOIN frames f2 ON f2.id = p.frame2_id "
+            "JOIN frames f3 ON f3.source_id = f2.source_id AND f3.frame_index = 2 * f2.frame_index - f1.frame_index "
+            "WHERE p.id = ? AND p.pair_path IS NULL AND f2.frame_index > f1.frame_index "
+            "ORDER BY f3.id LIMIT 1", [int(pair_id)])
+        if row is None:
+            return None
+        return FrameSource(row["path"], row["key"], row["format"], row["checksum"]), from_json(row["pose"])
 
     def find(self, frame1_id: int, frame2_id: int) -> dict | None:
         """``{"id", "name", "status", "preset", "flow_kind", "pair_format", "error"}`` of the pair of these frames, or None."""
