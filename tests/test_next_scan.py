@@ -113,11 +113,21 @@ def test_the_synthetic_next_scan_continues_the_scene():
 
 
 @pytest.mark.slow
-def test_a_slow_pedestrian_beside_the_sensor_is_found_with_the_next_scan():
+def test_a_slow_pedestrian_beside_the_sensor_is_found_with_the_next_scan(monkeypatch):
     import torch
 
+    import sfl_core.labeller.movers as movers
     from sfl_core.pipeline import estimate
     from sfl_core.synthetic import simulate_pair
+
+    screened = []  # the longest side of each pass's candidate rectangles
+    screen = movers._screen
+
+    def spy(points1, objects, rects, *args, **kwargs):
+        screened.append(max(max(r[3], r[4]) for r in rects))
+        return screen(points1, objects, rects, *args, **kwargs)
+
+    monkeypatch.setattr(movers, "_screen", spy)
 
     torch.set_num_threads(1)
     cfg = resolve_labeller_config("kitti")
@@ -131,9 +141,13 @@ def test_a_slow_pedestrian_beside_the_sensor_is_found_with_the_next_scan():
     assert alone.info["next_scan"] == {"skipped": "no next scan given"}
     err_alone = float(np.linalg.norm(alone.flow[rows] - sim.pair.flow[rows], axis=1).mean())
     assert err_alone > 0.8 * whole
+    screened.clear()
     fit = estimate(sim.pair, cfg, next_scan=sim.next_scan())
     err = float(np.linalg.norm(fit.flow[rows] - sim.pair.flow[rows], axis=1).mean())
     assert fit.info["next_scan"]["kept"] >= 1 and err < 0.3 * whole
+    # The pair's pass screens cars too; the next scan's screens pedestrian-sized pieces only
+    # (their rectangles are padded by 0.3 m a side).
+    assert len(screened) == 2 and screened[0] > 3.0 and screened[1] < cfg.next_scan.max_length + 0.6
 
 
 @pytest.fixture(scope="module")

@@ -119,6 +119,7 @@ def find_movers(
     moving: tuple[np.ndarray, np.ndarray] | None = None,
     faces: tuple[tuple[np.ndarray, ...], np.ndarray, np.ndarray] | None = None,
     sensor: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    max_length: float | None = None,
 ) -> Movers:
     """Find movers among the source rows ``free`` (module docstring).
 
@@ -135,6 +136,8 @@ def find_movers(
     faces: optional (rows (F arrays), boxes (F,7), motions (F,3)) of kept moving boxes to check
     as faces (:func:`_face_moves`).
     sensor: (3,) the lidar's position (normals face it).
+    max_length: optional, only candidates whose own rows span less than this (m) on both sides
+    are looked at (the next-scan step wants pedestrian-sized objects only).
     """
     n_refits = 0 if refits is None else len(refits[1])
     if not config.enabled or len(points2) < 10:
@@ -151,6 +154,11 @@ def find_movers(
         dense = _dense_candidates(points1, free, ground, points2, ego_T, rects, config, sensor)
         groups = groups + dense
         rects = rects + [fit_rectangle(points1[grp], pad=0.3) for grp in dense]
+    if max_length is not None:
+        # The rectangles are padded by 0.3 m a side (and raised to min_size).
+        on = [g for g, r in enumerate(rects) if max(r[3], r[4]) < max_length + 0.6]
+        hint_of = {k: hint_of[g] for k, g in enumerate(on) if g in hint_of}
+        groups, rects = [groups[g] for g in on], [rects[g] for g in on]
     if not groups and not n_refits:
         return replace(_none(), faces=face_ok)
     movable = np.flatnonzero(free)

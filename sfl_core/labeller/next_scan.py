@@ -110,7 +110,7 @@ def next_scan_movers(
     sensor = tuple(config.preprocess.sensor_origin)
     found = find_movers(pair.pc1, free & prep.crop1, ground1, next_scan.points[prep.crop2 & ~prep.ground2 & valid3],
                         ego13, config.movers, sample_rows=prep.idx1, index=index, tgt_normals=prep.normals2,
-                        sensor=sensor)
+                        sensor=sensor, max_length=config.next_scan.max_length)
     small = np.max(found.boxes[:, 3:5], axis=1) < config.next_scan.max_length if found.n else np.zeros(0, bool)
     report = {"ego": how, "found": int(found.n), "kept": 0, "contradicted": 0, "too_long": int((~small).sum())}
     if not small.any():
