@@ -24,6 +24,7 @@ from sfl_core.labeller.movers import (
     _refit,
     _register,
     _slide,
+    _staged_icp,
     _Views,
 )
 from sfl_core.ops import NNIndex, points_in_boxes
@@ -133,6 +134,35 @@ def test_batched_shift_icp_recovers_each_groups_own_shift():
     index = NNIndex(np.vstack(targets))
     shift = _batched_shift_icp(pts, group, np.zeros((2, 2)), index, np.vstack(normals).astype(float))
     np.testing.assert_allclose(shift, [[0.12, -0.05], [-0.3, 0.2]], atol=0.01)
+
+
+def test_staged_icp_is_planar_icp_and_skips_a_start_on_an_earlier_path():
+    from sfl_core.ops.planar_icp import planar_icp
+
+    rng = np.random.default_rng(3)
+    # A corner (x and y faces) moved by (0.2, -0.1): every start near it ends at that shift.
+    faces = [((5.5, 0.0, 0.0), (1, 0, 0)), ((5.0, 0.5, 0.0), (0, 1, 0))]
+    src = np.vstack([_plane_points(rng, c, nrm) for c, nrm in faces])
+    normals = np.vstack([np.tile(nrm, (200, 1)) for _, nrm in faces]).astype(float)
+    index = NNIndex(src + [0.2, -0.1, 0.0])
+    centre = np.array([5.0, 0.0, 0.0])
+    paths = []
+    first = _staged_icp(src, index, normals, centre, np.zeros(3), True, paths)
+    whole = planar_icp(src, index, normals, centre=centre, init=np.zeros(3), distances=(0.5, 0.25, 0.1),
+                       iterations=10, tol=1e-4, fit_yaw=True)
+    np.testing.assert_array_equal(first, whole)  # stage by stage is the one call
+    np.testing.assert_allclose(first, [0.0, 0.2, -0.1], atol=2e-3)
+    assert len(paths) == 1 and len(paths[0]) == 4  # the start and each stage's end
+    # A start within 2 cm, a farther one and one turned that fall onto the first path after a
+    # stage are skipped; each, registered alone, ends where the first did.
+    for start in ([0.0, 0.01, 0.01], [0.0, 0.1, 0.05], [0.05, 0.0, 0.0]):
+        assert _staged_icp(src, index, normals, centre, np.array(start), True, paths) is None
+        alone = _staged_icp(src, index, normals, centre, np.array(start), True, [])
+        np.testing.assert_allclose(alone, first, atol=2e-3)
+    assert len(paths) == 1
+    # A start that ends elsewhere (the shift alone, away from the corner's pull) is registered.
+    far = _staged_icp(src, index, normals, centre, np.array([0.0, 3.0, 3.0]), True, paths)
+    assert far is not None and len(paths) == 2 and np.abs(far - first).max() > 1.0
 
 
 def test_observed_shift_drops_what_a_single_face_cannot_show():

@@ -438,6 +438,35 @@ def test_preprocess_real_argoverse2_pair(shared_data):
     assert dyn_kept >= 0.8 * np.count_nonzero(pair.dynamic & out.crop1)
 
 
+def test_normals_on_demand_are_the_selected_rows_estimate_computed_once():
+    from scipy.spatial import cKDTree
+
+    from sfl_core.preprocess.normals import NormalsOnDemand
+
+    rng = np.random.default_rng(5)
+    wall = np.c_[np.full(800, 6.0), rng.uniform(-4, 4, 800), rng.uniform(-1.5, 1.5, 800)]
+    floor = np.c_[rng.uniform(0, 6, 800), rng.uniform(-4, 4, 800), np.full(800, -1.6)]
+    pts = np.vstack([wall, floor]).astype(np.float32)
+    sensor = (0.5, -0.2, 0.3)
+    lazy = NormalsOnDemand(pts, knn=12, sensor_origin=sensor, tree=cKDTree(pts.astype(np.float64)))
+    assert lazy.shape == (1600, 3) and len(lazy) == 1600
+    rows = rng.integers(0, 1600, size=(300,))  # repeats on purpose
+    got = lazy[rows]
+    want = estimate_normals(pts, knn=12, sensor_origin=sensor, at=rows).astype(np.float64)
+    np.testing.assert_array_equal(got, want)
+    assert lazy._known.sum() == len(np.unique(rows))  # only the rows asked for were computed
+    again = lazy[rows[::-1]]
+    np.testing.assert_array_equal(again, want[::-1])
+    # A wall at x = 6 faces the sensor at the origin side: normals point to -x (away from the
+    # floor it meets at its foot).
+    wall_rows = rows[(rows < 800) & (pts[rows, 2] > -1.0)]
+    assert np.all(lazy[wall_rows][:, 0] < -0.99)
+    with pytest.raises(ValueError, match="knn"):
+        NormalsOnDemand(pts, knn=2)
+    with pytest.raises(ValueError, match="non-finite"):
+        NormalsOnDemand(np.vstack([pts, [[np.nan, 0, 0]]]).astype(np.float32))
+
+
 def test_normals_at_selected_rows_match_the_all_rows_estimate():
     # A scan-like cloud: a wall, a floor and a sphere, so neighbourhoods differ in shape.
     rng = np.random.default_rng(4)

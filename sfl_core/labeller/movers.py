@@ -47,7 +47,7 @@ from ..ops.boxes import PointTree, box_point_pairs, grown_box, points_in_boxes
 from ..ops.knn import NNIndex
 from ..ops.planar_icp import apply_planar_motion, planar_icp
 from ..ops.robust import tukey_weights
-from ..preprocess.normals import estimate_normals
+from ..preprocess.normals import NormalsOnDemand
 from .anchors import fit_rectangle, segments
 from .config import MoversConfig
 from .distance import plane_residual
@@ -384,9 +384,9 @@ def _local_target(points2, points1, ego_T, rects, config, sensor, reach: float =
     near = np.unique(np.fromiter(itertools.chain.from_iterable(lists), dtype=np.int64))
     if len(near) < 10:
         return None, None
-    local = points2[near].astype(np.float64)
-    normals = estimate_normals(local.astype(np.float32), knn=12, sensor_origin=sensor).astype(np.float64)
-    return NNIndex(local), normals
+    index = NNIndex(points2[near].astype(np.float64))
+    # Normals of the rows a search reaches only (about one in eight of them).
+    return index, NormalsOnDemand(index.target, knn=12, sensor_origin=sensor, tree=index.tree)
 
 
 class _GroundHeight:
@@ -543,8 +543,9 @@ def _dense_candidates(points1, free, ground, points2, ego_T, rects, config, sens
             return []
     warped = apply_transform(ego_T, points1[rows], dtype=np.float64)
     target = points2[_voxel_rows(points2, np.arange(len(points2)), config.dense_voxel / 2)].astype(np.float64)
-    normals = estimate_normals(target.astype(np.float32), knn=12, sensor_origin=sensor).astype(np.float64)
-    d = _distance(warped, NNIndex(target), normals, config, slack=config.detect_slack)
+    index = NNIndex(target)
+    normals = NormalsOnDemand(target, knn=12, sensor_origin=sensor, tree=index.tree)
+    d = _distance(warped, index, normals, config, slack=config.detect_slack)
     labels = segments(points1[rows], eps=config.segment_eps, min_points=1)
     out, score = [], []
     diag = np.hypot(*config.max_size[:2])
@@ -754,14 +755,16 @@ def _register(pts, box, ego_T, index, normals, shift, hint, config, rng, ends=No
     if hint is not None and np.all(np.isfinite(hint)):
         starts.append(np.array([hint[0] if fit_yaw else 0.0, hint[1], hint[2]]))
     best, best_cost = np.zeros(3), base
+    paths: list[list[np.ndarray]] = []  # where each registered start stood after each stage
     for m0 in starts:
         if np.hypot(m0[1], m0[2]) > reach:
             continue
         if few:
             m = np.array([0.0, *_point_shift(warped, index, m0[1:])])
         else:
-            m = planar_icp(warped, index, normals, centre=centre, init=m0, distances=(0.5, 0.25, 0.1),
-                           iterations=10, tol=1e-4, fit_yaw=fit_yaw)
+            m = _staged_icp(warped, index, normals, centre, m0, fit_yaw, paths)
+            if m is None:
+                continue  # on an earlier start's path: it ends where that one did
         if abs(m[0]) > config.max_yaw or np.hypot(m[1], m[2]) > reach:
             continue
         c = cost(m)
@@ -793,6 +796,29 @@ def _register(pts, box, ego_T, index, normals, shift, hint, config, rng, ends=No
                 min_gain=_min_gain(box, config, face=_face_axis(full, box, config), shift=best[1:]),
                 hidden_of=hidden_of, min_step=min_step,
                 whole=max(box[3], box[4]) < config.small_length)
+
+
+def _staged_icp(warped, index, normals, centre, start, fit_yaw, paths, *, distances=(0.5, 0.25, 0.1),
+                same_start: float = 0.02, same_stage: float = 1e-3) -> np.ndarray | None:
+    """Robust point-to-plane ICP of ``warped (P,3)`` from ``start`` (3,), stage by stage
+    (``distances``), as one :func:`planar_icp` call over them would; None when the start lies
+    within ``same_start`` (m, same yaw) of an earlier start of ``paths`` or a stage ends within
+    ``same_stage`` (m and rad) of where an earlier start's same stage ended: it would end where
+    that one did (measured on the real pairs: every start within 2 cm of an earlier one ended
+    within 2 mm of it, and a third of the starts are such). paths: the stage ends of the
+    earlier starts, one list per start; this start's are added."""
+    for path in paths:
+        if abs(path[0][0] - start[0]) < 1e-3 and np.hypot(*(path[0][1:] - start[1:])) < same_start:
+            return None
+    m, path = np.asarray(start, dtype=np.float64), [np.asarray(start, dtype=np.float64)]
+    for s, dist in enumerate(distances):
+        m = planar_icp(warped, index, normals, centre=centre, init=m, distances=(dist,), iterations=10, tol=1e-4,
+                       fit_yaw=fit_yaw)
+        if any(np.abs(other[s + 1] - m).max() < same_stage for other in paths):
+            return None
+        path.append(m)
+    paths.append(path)
+    return m
 
 
 def _point_shift(pts: np.ndarray, index: NNIndex, start: np.ndarray, distances=(0.5, 0.25, 0.12),

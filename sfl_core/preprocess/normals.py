@@ -106,8 +106,51 @@ def _finish(normals: np.ndarray, to_sensor: np.ndarray, fallback: np.ndarray, ba
     return normals.astype(np.float32)
 
 
-def _normals_at(p64: np.ndarray, rows: np.ndarray, *, knn: int, radius: float | None, origin: np.ndarray) -> np.ndarray:
-    """Principal-component normals of ``p64[rows]`` from their neighbourhoods in ``p64``."""
+class NormalsOnDemand:
+    """The normals :func:`estimate_normals` gives with ``at`` (``knn`` neighbours, facing the
+    sensor) of a fixed cloud, each row's computed the first time it is asked for: a search that
+    only ever reaches a few of a large cloud's rows pays for those alone.
+
+    Index it as the ``(N,3)`` float64 array it stands for: ``normals[idx]`` with ``idx`` an int
+    array of rows (``shape`` is ``(N,3)``). points: (N,3) finite float, lidar frame, metres;
+    tree: optional scipy ``cKDTree`` over exactly these points (reused, not rebuilt).
+    """
+
+    def __init__(self, points: np.ndarray, *, knn: int = 30, sensor_origin: Sequence[float] = (0.0, 0.0, 0.0),
+                 tree=None) -> None:
+        pts = _check_points("points", points)
+        if not isinstance(knn, (int, np.integer)) or knn < 3:
+            raise ValueError(f"normals knn must be an int >= 3, got {knn!r}")
+        if not np.isfinite(pts).all():
+            raise ValueError("points has rows with non-finite coordinates; drop them before estimating normals")
+        self._p64 = pts.astype(np.float64)
+        self._knn, self._origin = int(knn), np.asarray(sensor_origin, dtype=np.float64).reshape(3)
+        if tree is None:
+            from scipy.spatial import cKDTree
+
+            tree = cKDTree(self._p64)
+        self._tree = tree
+        self._values = np.zeros((len(pts), 3))
+        self._known = np.zeros(len(pts), bool)
+        self.shape = (len(pts), 3)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, rows) -> np.ndarray:
+        rows = np.asarray(rows, dtype=np.int64)
+        todo = np.unique(rows[~self._known[rows]])
+        if len(todo):
+            self._values[todo] = _normals_at(self._p64, todo, knn=self._knn, radius=None, origin=self._origin,
+                                             tree=self._tree)
+            self._known[todo] = True
+        return self._values[rows]
+
+
+def _normals_at(p64: np.ndarray, rows: np.ndarray, *, knn: int, radius: float | None, origin: np.ndarray,
+                tree=None) -> np.ndarray:
+    """Principal-component normals of ``p64[rows]`` from their neighbourhoods in ``p64``
+    (``tree``: an optional cKDTree over ``p64``)."""
     from scipy.spatial import cKDTree
 
     q = p64[rows]  # (M, 3)
@@ -115,7 +158,8 @@ def _normals_at(p64: np.ndarray, rows: np.ndarray, *, knn: int, radius: float | 
     fallback = _fallback(to_sensor)
     k = min(knn, p64.shape[0])
     ub = np.inf if radius is None else float(radius)
-    dist, nbr = cKDTree(p64).query(q, k=k, distance_upper_bound=ub)  # (M, k), missing = len(p64)
+    tree = cKDTree(p64) if tree is None else tree
+    dist, nbr = tree.query(q, k=k, distance_upper_bound=ub)  # (M, k), missing = len(p64)
     dist, nbr = dist.reshape(len(q), k), nbr.reshape(len(q), k)
     found = np.isfinite(dist)  # (M, k)
     count = found.sum(axis=1)
