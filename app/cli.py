@@ -542,7 +542,8 @@ def fits(
             "parent_fit_id": r["parent_fit_id"], "started_at": r["started_at"], "quality": r["quality"],
             "epe3d": r["epe3d"], "mdyn": r["mdyn"], "n_kept": r["n_kept"], "edit_log": r["edit_log"],
             "current": r["id"] == current, "accepted": r["id"] in accepted, "ego_mode": r["ego_mode"],
-            "ego_dt_m": r["ego_dt_m"], "ego_drot_deg": r["ego_drot_deg"], "ego_flag": r["ego_flag"]} for r in rows]
+            "ego_dt_m": r["ego_dt_m"], "ego_drot_deg": r["ego_drot_deg"], "ego_flag": r["ego_flag"],
+            "next_scan": r["next_scan"]} for r in rows]
     if as_json:
         _emit("fits", {"pair_id": pair, "fits": out})
         return
@@ -558,6 +559,8 @@ def fits(
     for r in out:
         if r["ego_flag"]:
             typer.echo(f"  fit {r['id']}: {r['ego_flag']}")
+        if r["next_scan"] and r["next_scan"] != "not used: no next scan given":
+            typer.echo(f"  fit {r['id']}: next scan: {r['next_scan']}")
 
 
 @app.command()

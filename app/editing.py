@@ -53,8 +53,9 @@ def edit_pair(store: Store, pair_id: int, *, base_fit_id: int, ops: list[dict], 
         n_boxes=int(len(edited.boxes)), n_kept=edited.n_kept, n_dynamic=int(edited.dynamic.sum()),
         epe3d=metrics["epe3d"] if metrics else None, mdyn=metrics.get("mdyn") if metrics else None, metrics=metrics,
         seconds=time.perf_counter() - t0, worker=f"edit:{author}", software_version=software_version(),
-        # Edits move boxes, never the ego motion: the revision keeps its base's ego record.
+        # Edits move boxes, never the ego motion: the revision keeps its base's ego record, and
+        # what the labeller's next-scan step did for the base.
         ego_mode=base.get("ego_mode"), ego_dt_m=base.get("ego_dt_m"), ego_drot_deg=base.get("ego_drot_deg"),
-        ego_flag=base.get("ego_flag"),
+        ego_flag=base.get("ego_flag"), next_scan=base.get("next_scan"),
     ).to_dict())
     return store.fits.get(new["id"])

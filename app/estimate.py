@@ -127,16 +127,13 @@ def _capture_words(capture: dict | None) -> str:
 
 
 def _next_words(report: dict | None) -> str:
-    """``, next scan: 2 slow movers (3 found, 1 contradicted by the pair)``: what the next-scan step did, when it ran."""
+    """``, next scan: 2 slow movers (3 found against it, 1 contradicted by the pair)``: what the
+    next-scan step did, when it ran (:func:`app.labelling.next_scan_words`)."""
+    from app.labelling import next_scan_words
+
     if not report or "found" not in report:
         return ""
-    words = f", next scan: {report['kept']} slow mover{'s' if report['kept'] != 1 else ''}"
-    if report["found"] != report["kept"]:
-        words += f" ({report['found']} found against it"
-        words += f", {report['contradicted']} contradicted by the pair" if report.get("contradicted") else ""
-        words += f", {report['too_long']} too long to confirm" if report.get("too_long") else ""
-        words += ")"
-    return words
+    return f", next scan: {next_scan_words(report)}"
 
 
 def metrics_line(m: dict, flow_kind: str) -> str:

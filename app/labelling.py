@@ -111,7 +111,8 @@ class PairResult:
     when the pair has ground truth, ``config`` (the labeller config dict), ``checksum`` of the fit
     file, ``seconds``, ``worker`` (host:pid), ``software_version``. The ego motion: ``ego_mode``
     used, its disagreement with the pair's poses ``ego_dt_m`` (m) and ``ego_drot_deg`` (degrees;
-    None without poses) and ``ego_flag`` (:func:`ego_flag`).
+    None without poses) and ``ego_flag`` (:func:`ego_flag`). ``next_scan``: what the next-scan
+    step did (:func:`next_scan_words`).
     """
 
     pair_id: int
@@ -138,6 +139,7 @@ class PairResult:
     ego_dt_m: float | None = None
     ego_drot_deg: float | None = None
     ego_flag: str | None = None
+    next_scan: str | None = None
 
     def to_dict(self) -> dict:
         """Plain dict of every field (what :meth:`app.store.FitTable.finish` reads)."""
@@ -316,7 +318,29 @@ def label_pair(task: LabelTask, *, on_step: Callable[[dict], None] | None = None
         seconds=time.perf_counter() - t0, worker=worker_name(), software_version=software_version(),
         ego_mode=ego.get("mode"), ego_dt_m=_finite(ego.get("dt_m")), ego_drot_deg=_finite(ego.get("drot_deg")),
         ego_flag=ego_flag(ego.get("dt_m"), ego.get("drot_deg"), pose_source),
+        next_scan=next_scan_words(info.get("next_scan")),
     )
+
+
+def next_scan_words(report: dict | None) -> str | None:
+    """What a fit's next-scan step did (its ``info["next_scan"]``, see
+    :func:`sfl_core.labeller.next_scan.next_scan_movers`), in a reviewer's words:
+    ``2 slow movers (3 found against it, 1 contradicted by the pair)``, ``no slow mover``, or
+    ``not used: <why>`` (no next scan, one that could not be read, ...); None without a report."""
+    if not report:
+        return None
+    if "found" not in report:
+        return f"not used: {report.get('skipped', 'no next scan given')}"
+    kept = int(report.get("kept", 0))
+    words = f"{kept} slow mover{'s' if kept != 1 else ''}" if kept else "no slow mover"
+    if report["found"] != kept:
+        notes = [f"{report['found']} found against it"]
+        if report.get("contradicted"):
+            notes.append(f"{report['contradicted']} contradicted by the pair")
+        if report.get("too_long"):
+            notes.append(f"{report['too_long']} too long to confirm")
+        words += f" ({', '.join(notes)})"
+    return words
 
 
 def crashed_result(pair_id: int, fit_id: int, message: str) -> PairResult:

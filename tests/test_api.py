@@ -308,6 +308,7 @@ def test_an_edit_is_a_new_revision_and_a_stale_one_is_refused(client, projects):
     assert fit["origin"] == "edited" and fit["parent_fit_id"] == base and fit["author"] == "ana"
     assert fit["edit_log"] == [{"op": "set_static", "box": box["box"]}] and after["fit_id"] == fit["id"]
     assert fit["n_dynamic"] < pair["fit"]["n_dynamic"] and fit["state"] == "ok"
+    assert fit["next_scan"] == pair["fit"]["next_scan"] is not None  # how the base was labelled
     assert fit["epe3d"] is not None and fit["metrics"]["epe3d"] == pytest.approx(fit["epe3d"])  # recomputed
     assert [f["id"] for f in client.get("/api/projects/demo/pairs/1/fits").json()["fits"]][:2] == [fit["id"], base]
     assert client.get("/api/projects/demo").json()["edited"] == 1

@@ -131,6 +131,8 @@ def test_review_walkthrough(browser, server):
     # The quality panel shows the Argoverse 2 challenge metric of a pair with classes.
     scores = page.locator("#scores").inner_text()
     assert "mDyn (AV2)" in scores and "three-way FD / FS / BS" in scores, scores
+    # The fit panel says what the next-scan step did.
+    assert "next scan\n1 slow mover (2 found against it, 1 contradicted by the pair)" in page.locator("#fit").inner_text()
     # The box list: every kept box of the fit, the worst first.
     page.wait_for_selector("#boxes tr.box-row")
     boxes = page.evaluate("fetch(location.pathname.replace('/projects/', '/api/projects/') + '/boxes').then(r => r.json())")

@@ -4,6 +4,7 @@ synthetic scenes' third scan that measures them."""
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -186,7 +187,7 @@ def test_the_store_knows_each_pairs_next_scan(tmp_path, three_frames):
 def test_labelling_a_sequence_uses_the_next_scan_and_survives_losing_it(tmp_path, three_frames):
     import shutil
 
-    from app.labelling import LabelTask, label_pair
+    from app.labelling import LabelTask, label_pair, next_scan_words
     from sfl_core.labeller.fit import load_fit
 
     three_frames = Path(shutil.copytree(three_frames, tmp_path / "seq"))  # this test changes a scan
@@ -199,6 +200,9 @@ def test_labelling_a_sequence_uses_the_next_scan_and_survives_losing_it(tmp_path
         result = label_pair(task)
         store.fits.finish(fit["id"], result.to_dict())
         assert result.ok, result.error
+        # The fit row keeps what the step did in words, for the review page and sfl fits.
+        assert store.fits.get(fit["id"])["next_scan"] == result.next_scan == next_scan_words(
+            load_fit(task.fit_path).info["next_scan"])
         return task, load_fit(task.fit_path).info["next_scan"]
 
     task, report = run()
@@ -209,7 +213,19 @@ def test_labelling_a_sequence_uses_the_next_scan_and_survives_losing_it(tmp_path
     (three_frames / "velodyne" / "000012.bin").write_bytes(b"\x00" * 32)
     _, report = run()
     assert "next scan could not be read" in report["skipped"] and "changed since it was imported" in report["skipped"]
+    assert store.fits.get(store.pairs.get(first)["fit_id"])["next_scan"].startswith("not used: the next scan could not")
     store.close()
+
+
+def test_next_scan_words_say_what_the_step_did():
+    from app.labelling import next_scan_words
+
+    assert next_scan_words(None) is None
+    assert next_scan_words({"skipped": "no next scan given"}) == "not used: no next scan given"
+    assert next_scan_words({"ego": "icp", "found": 0, "kept": 0, "contradicted": 0, "too_long": 0}) == "no slow mover"
+    assert next_scan_words({"ego": "icp", "found": 1, "kept": 1, "contradicted": 0, "too_long": 0}) == "1 slow mover"
+    assert next_scan_words({"ego": "icp", "found": 4, "kept": 2, "contradicted": 1, "too_long": 1}) == (
+        "2 slow movers (4 found against it, 1 contradicted by the pair, 1 too long to confirm)")
 
 
 def test_sfl_label_gives_a_sequence_its_next_scan_unless_told_not_to(tmp_path, three_frames):
@@ -232,3 +248,6 @@ def test_sfl_label_gives_a_sequence_its_next_scan_unless_told_not_to(tmp_path, t
         job = store.jobs.get(store.fits.get(fits[0]["id"])["job_id"])
     assert reports == [{"skipped": "no next scan given"}] * 2
     assert job["params"]["next_scan"] is False
+    res = runner.invoke(app, ["fits", str(root), str(fits[0]["pair_id"]), "--json"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.output)["fits"][0]["next_scan"] == "not used: no next scan given"

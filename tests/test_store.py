@@ -69,12 +69,12 @@ def store(tmp_path):
 
 
 def test_schema_version_matches_the_migrations_and_pragmas_are_set(store):
-    assert SCHEMA_VERSION == len(migrations.pending(_memory_db())) == 4
+    assert SCHEMA_VERSION == len(migrations.pending(_memory_db())) == 5
     assert store.db.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
     assert store.db.journal_mode == "wal"
     assert store.db.execute("PRAGMA foreign_keys").fetchone()[0] == 1
     assert [m.name for m in migrations.applied(store.db)] == ["0001_initial", "0002_challenge_metric", "0003_fit_revisions",
-                                                          "0004_fit_ego"]
+                                                          "0004_fit_ego", "0005_fit_next_scan"]
     assert {"frames", "pairs", "fits", "label_sets", "reviews", "exports", "jobs"} <= set(store.db.table_names())
     assert store.integrity_check() == "ok"
     # Foreign keys are enforced: a pair cannot point at frames that do not exist.
@@ -421,16 +421,17 @@ def test_a_version_1_project_is_migrated_on_open_and_keeps_its_rows(tmp_path):
                        "ALTER TABLE fits DROP COLUMN author; ALTER TABLE fits DROP COLUMN edit_log; "
                        "ALTER TABLE fits DROP COLUMN ego_mode; ALTER TABLE fits DROP COLUMN ego_dt_m; "
                        "ALTER TABLE fits DROP COLUMN ego_drot_deg; ALTER TABLE fits DROP COLUMN ego_flag; "
+                       "ALTER TABLE fits DROP COLUMN next_scan; "
                        "DELETE FROM _sqlite_migrations WHERE name IN ('0002_challenge_metric', '0003_fit_revisions', "
-                       "'0004_fit_ego'); PRAGMA user_version = 1;")
+                       "'0004_fit_ego', '0005_fit_next_scan'); PRAGMA user_version = 1;")
     conn.close()
     with Store.open(tmp_path / "old") as s:
-        assert s.info()["schema_version"] == SCHEMA_VERSION == 4
+        assert s.info()["schema_version"] == SCHEMA_VERSION == 5
         row = s.pairs.get(ids[0])
         assert row["quality"] == pytest.approx(0.1) and row["mdyn"] is None and row["fit"]["mdyn"] is None
         assert row["fit"]["origin"] == "auto" and row["fit"]["parent_fit_id"] is None
-        assert row["fit"]["ego_mode"] is None and row["fit"]["ego_flag"] is None
-        assert [m.name for m in migrations.applied(s.db)][-1] == "0004_fit_ego"
+        assert row["fit"]["ego_mode"] is None and row["fit"]["ego_flag"] is None and row["fit"]["next_scan"] is None
+        assert [m.name for m in migrations.applied(s.db)][-1] == "0005_fit_next_scan"
 
 
 def test_fits_are_revisions_with_a_parent_origin_and_author(store):

@@ -53,7 +53,7 @@ def oracle_fit(sim, noise_m: float = 0.0, seed: int = 0):
 
 def record_fit(store: Store, pair_id: int, sim, noise_m: float = 0.0) -> dict:
     """Record an oracle fit of pair ``pair_id`` as its current fit (files, quality, EPE); the fit row."""
-    from app.labelling import PairResult, fit_metrics
+    from app.labelling import PairResult, fit_metrics, next_scan_words
     from app.pair_io import write_fit_files
     from sfl_core.quality import label_quality
 
@@ -67,6 +67,8 @@ def record_fit(store: Store, pair_id: int, sim, noise_m: float = 0.0) -> dict:
         pair_id=pair_id, fit_id=row["id"], ok=True, config=fit.config, checksum=digest, final_loss=0.2,
         quality=q.quality, outlier_share=q.outlier_share, n_boxes=len(fit.boxes), n_kept=fit.n_kept,
         n_dynamic=int(fit.dynamic.sum()), epe3d=m["epe3d"], mdyn=m.get("mdyn"), metrics=m, seconds=0.0, worker="test",
+        # As if the scan after the pair had confirmed one slow mover.
+        next_scan=next_scan_words({"ego": "icp", "found": 2, "kept": 1, "contradicted": 1, "too_long": 0}),
     ).to_dict())
     return store.fits.get(row["id"])
 

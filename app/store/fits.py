@@ -29,7 +29,8 @@ class FitTable(Table):
         (the pair's fit it replaced), ``origin`` (auto / edited), ``author`` and ``edit_log`` (list
         or None), and where its ego motion came from: ``ego_mode`` (estimate / poses / poses-init),
         ``ego_dt_m`` / ``ego_drot_deg`` (its disagreement with the pair's poses, metres / degrees;
-        None without poses) and ``ego_flag`` (a sentence when that needs a reviewer's look)."""
+        None without poses), ``ego_flag`` (a sentence when that needs a reviewer's look) and
+        ``next_scan`` (what its next-scan step did, in words; None for fits made before)."""
         row = self._one("SELECT * FROM fits WHERE id = ?", [int(fit_id)])
         if row is None:
             raise FitNotFound(fit_id)
@@ -96,7 +97,7 @@ class FitTable(Table):
         result keys used: ``ok``, ``error``, ``error_detail``, ``config``, ``checksum``,
         ``final_loss``, ``quality``, ``outlier_share``, ``n_boxes``, ``n_kept``, ``n_dynamic``,
         ``epe3d``, ``mdyn``, ``metrics``, ``seconds``, ``worker``, ``software_version``, and the
-        optional ``ego_mode``, ``ego_dt_m``, ``ego_drot_deg``, ``ego_flag``.
+        optional ``ego_mode``, ``ego_dt_m``, ``ego_drot_deg``, ``ego_flag``, ``next_scan``.
 
         Returns False, recording nothing, when the fit is no longer running (a late result of a
         task whose run was already recovered as interrupted).
@@ -114,14 +115,14 @@ class FitTable(Table):
                     "UPDATE fits SET state = 'ok', config = ?, checksum = ?, final_loss = ?, quality = ?, "
                     "outlier_share = ?, n_boxes = ?, n_kept = ?, n_dynamic = ?, epe3d = ?, mdyn = ?, metrics = ?, "
                     "seconds = ?, worker = ?, software_version = ?, error = NULL, finished_at = ?, ego_mode = ?, "
-                    "ego_dt_m = ?, ego_drot_deg = ?, ego_flag = ? WHERE id = ?",
+                    "ego_dt_m = ?, ego_drot_deg = ?, ego_flag = ?, next_scan = ? WHERE id = ?",
                     [to_json(r.get("config")), r.get("checksum"), finite_or_none(r.get("final_loss")),
                      finite_or_none(r.get("quality")), finite_or_none(r.get("outlier_share")), r.get("n_boxes"),
                      r.get("n_kept"), r.get("n_dynamic"), finite_or_none(r.get("epe3d")), finite_or_none(r.get("mdyn")),
                      None if r.get("metrics") is None else to_json(r["metrics"]), finite_or_none(r.get("seconds")),
                      r.get("worker"), r.get("software_version") or software_version(), now, r.get("ego_mode"),
                      finite_or_none(r.get("ego_dt_m")), finite_or_none(r.get("ego_drot_deg")), r.get("ego_flag"),
-                     int(fit_id)],
+                     r.get("next_scan"), int(fit_id)],
                 )
                 db.execute(
                     "UPDATE pairs SET status = 'labelled', fit_id = ?, preset = (SELECT preset FROM fits WHERE id = ?), "

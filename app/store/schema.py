@@ -15,7 +15,8 @@ referenced by their path relative to the project root):
                 JSON, fit file, final loss, quality, EPE metrics (JSON, with the challenge
                 metric's bucket sums), mDyn, time, software version, error text, and the ego
                 motion's source (estimate / poses / poses-init) with its disagreement with the
-                pair's poses and a review flag when that is large.
+                pair's poses and a review flag when that is large, and what its next-scan step
+                did (in words).
 ``label_sets``  augmentation config + seed + variant count, tied to a fit.
 ``reviews``     accept / reject decisions with reviewer, note and time; history kept, latest wins
                 (it is also written to ``pairs.status``).
@@ -238,7 +239,15 @@ def m0004_fit_ego(db: Database) -> None:
     db.execute("ALTER TABLE fits ADD COLUMN ego_flag TEXT")
 
 
-SCHEMA_VERSION = 4
+@migrations(name="0005_fit_next_scan")
+def m0005_fit_next_scan(db: Database) -> None:
+    """What each fit's next-scan step did, in a reviewer's words (``next_scan``: the slow movers it
+    kept against the scan after the pair, or why it did not run: no next scan, or one that could
+    not be read; :func:`app.labelling.next_scan_words`); NULL for fits made before."""
+    db.execute("ALTER TABLE fits ADD COLUMN next_scan TEXT")
+
+
+SCHEMA_VERSION = 5
 """Version of the schema this sfl writes: the number of migrations above (a test checks they agree)."""
 
 

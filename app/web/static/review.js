@@ -180,6 +180,8 @@ function render(p) {
     ["ego motion", (fit.ego_mode ?? "–") + (fit.ego_dt_m === null || fit.ego_dt_m === undefined ? ""
       : ` (${fmt(fit.ego_dt_m)} m, ${fmt(fit.ego_drot_deg, 2)} deg from the poses')`)
       + (fit.ego_flag ? ` · check poses: ${fit.ego_flag}` : "")],
+    // The slow movers the scan after the pair confirmed, or why it was not used (none, unreadable).
+    ["next scan", fit.next_scan ?? "–"],
     ["time", fit.seconds === null ? "–" : `${fmt(fit.seconds, 1)} s`], ["finished", (fit.finished_at || "").replace("T", " ").slice(0, 19)],
   ] : [["fit", "none yet (auto-label the project or re-optimise)"]]);
   const m = (fit && fit.metrics) || {};
