@@ -583,6 +583,9 @@ def estimate(
     next_scan: Optional[Path] = typer.Option(
         None, "--next", help="The scan after the target (same sensor, any scan format): movers too slow for one "
         "interval to show are looked for against it, over two."),
+    log_next: bool = typer.Option(
+        True, "--next-scan/--no-next-scan", help="With --pair an Argoverse 2 log: use its sweep after the pair "
+        "as the next scan (with its pose) when it has one."),
 ) -> None:
     """Fit boxes and motions to one pair and write a flow for every row of the source file."""
     from app.estimate import run_estimate
@@ -596,11 +599,13 @@ def estimate(
         _fail("give SOURCE and TARGET scans, or --pair FILE")
     if pair is not None and (source is not None or target is not None):
         _fail("give either SOURCE TARGET or --pair, not both")
+    if next_scan is not None and not log_next:
+        _fail("give --next SCAN or --no-next-scan, not both")
     with _errors_end_in_one_line():
         line = run_estimate(
             source=source, target=target, pair=pair, out=out, preset=preset, frame=frame,
             points=parse_point_count(points, minimum=64), iters=iters, seed=seed, threads=threads, ego=ego,
-            next_scan=next_scan,
+            next_scan=next_scan, log_next=log_next,
         )
     typer.echo(line)
 

@@ -57,7 +57,7 @@ def default_preset(*, source=None, pair=None) -> str:
 
 
 def run_estimate(*, source, target, pair, out, preset, frame, points, iters, seed, threads,
-                 ego: str | None = None, next_scan=None) -> str:
+                 ego: str | None = None, next_scan=None, log_next: bool = True) -> str:
     """Load, fit, save; return the one-line summary. Raises ValueError/FileNotFoundError on bad input.
 
     preset: a labeller preset name, or None to pick one from the input's format (:func:`default_preset`).
@@ -65,12 +65,15 @@ def run_estimate(*, source, target, pair, out, preset, frame, points, iters, see
     ego: ``estimate``, ``poses`` or ``poses-init`` (None: the preset's); a pair file's ``ego_T``
     (its poses) is what the last two use, two scans have none and are estimated.
     next_scan: optional path of the scan after the target (any scan format, in ``frame``): slow
-    movers are looked for against it too (:mod:`sfl_core.labeller.next_scan`).
+    movers are looked for against it too (:mod:`sfl_core.labeller.next_scan`). log_next: a
+    ``pair`` that is an Argoverse 2 log with a sweep after the pair's gets that sweep as its
+    next scan (and its pose, where the log has one), unless False or ``next_scan`` is given.
     """
     import torch
 
     from app.labelling import fit_metrics
     from sfl_core.io import load_pair, load_pair_from_scans, load_scan
+    from sfl_core.io.pairs import av2_next_sweep, detect_pair_format
     from sfl_core.labeller.fit import save_fit
     from sfl_core.pipeline import estimate
 
@@ -91,11 +94,19 @@ def run_estimate(*, source, target, pair, out, preset, frame, points, iters, see
     else:
         p = load_pair_from_scans(source, target, frame=frame)
     later = None if next_scan is None else load_scan(next_scan, frame=frame)
+    later_ego, later_path = None, next_scan
+    if later is None and log_next and pair is not None and detect_pair_format(pair) == "av2-log":
+        found = av2_next_sweep(pair)
+        if found is not None:
+            later_path, later_ego = found
+            later = load_scan(later_path, format="argoverse2")
     t0 = time.perf_counter()
-    fit = estimate(p, cfg, pose_ego=p.ego_T, next_scan=later)
+    fit = estimate(p, cfg, pose_ego=p.ego_T, next_scan=later, next_pose_ego=later_ego)
     elapsed = time.perf_counter() - t0
     metrics = fit_metrics(p, fit)
     info = dict(fit.info, frame="lidar", load_s=t0 - t_load, source=list(p.source))
+    if later_path is not None:
+        info["next_scan"] = dict(info["next_scan"], scan=str(later_path))
     if metrics is not None:
         info["metrics"] = {k: v for k, v in metrics.items() if not k.endswith("buckets")}
     fit = dataclasses.replace(fit, info=info)
@@ -105,7 +116,7 @@ def run_estimate(*, source, target, pair, out, preset, frame, points, iters, see
     line = (f"{out}: {elapsed:.2f} s, {len(p.pc1)} source rows, {fit.n_kept} of {len(fit.boxes)} boxes kept, "
             f"{int(fit.dynamic.sum())} dynamic rows, final loss {fit.final_loss:.4f}, preset {preset}"
             + _ego_words(fit.info.get("ego")) + _capture_words(fit.info.get("capture"))
-            + _next_words(fit.info.get("next_scan")))
+            + _next_words(fit.info.get("next_scan"), log=later is not None and next_scan is None))
     return line if metrics is None else line + "\n" + metrics_line(metrics, p.flow_kind)
 
 
@@ -126,14 +137,16 @@ def _capture_words(capture: dict | None) -> str:
     return f", {capture['refitted']} of {capture['boxes']} fast boxes refitted with the capture times"
 
 
-def _next_words(report: dict | None) -> str:
+def _next_words(report: dict | None, *, log: bool = False) -> str:
     """``, next scan: 2 slow movers (3 found against it, 1 contradicted by the pair)``: what the
-    next-scan step did, when it ran (:func:`app.labelling.next_scan_words`)."""
+    next-scan step did, when it ran (:func:`app.labelling.next_scan_words`); ``log``: the scan
+    was the log's next sweep, which the line names."""
     from app.labelling import next_scan_words
 
     if not report or "found" not in report:
         return ""
-    return f", next scan: {next_scan_words(report)}"
+    where = f" (the log's next sweep {Path(report['scan']).name})" if log and report.get("scan") else ""
+    return f", next scan{where}: {next_scan_words(report)}"
 
 
 def metrics_line(m: dict, flow_kind: str) -> str:

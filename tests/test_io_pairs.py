@@ -14,6 +14,7 @@ from sfl_core.errors import ScanFormatError
 from sfl_core.frames import R_CAMERA_LIDAR, apply_transform, camera_to_lidar, lidar_to_camera
 from sfl_core.io.pairs import (
     SCHEMA_VERSION,
+    av2_next_sweep,
     detect_pair_format,
     load_pair,
     load_pair_from_scans,
@@ -186,6 +187,24 @@ def test_av2_log_adapter(tmp_path: Path) -> None:
     assert any("city_SE3_egovehicle" in n for n in pair.notes)
     assert pair.timestamps[1] - pair.timestamps[0] == pytest.approx(0.1)
     assert pair.intensity1 is not None
+
+
+def test_av2_log_next_sweep_is_the_one_after_the_pair_with_its_pose(tmp_path: Path) -> None:
+    info = make_av2_log(tmp_path / "a")  # labels the first of three sweeps
+    nxt, ego = av2_next_sweep(tmp_path / "a")
+    assert nxt.name == f"{info['stamps'][2]}.feather"
+    assert ego is None  # the log's poses stop at the second sweep
+    # With a pose at the third sweep, the ego motion from the source to it.
+    T = [rigid([0, 0, 0.0], [10.0, 0, 0]), rigid([0, 0, 0.02], [11.0, 0.1, 0]), rigid([0, 0, 0.05], [12.1, 0.3, 0])]
+    q = np.array([Rotation.from_matrix(P[:3, :3]).as_quat() for P in T])
+    write_feather(tmp_path / "a" / "city_SE3_egovehicle.feather", timestamp_ns=np.array(info["stamps"], np.int64),
+                  qw=q[:, 3], qx=q[:, 0], qy=q[:, 1], qz=q[:, 2], tx_m=np.array([P[0, 3] for P in T]),
+                  ty_m=np.array([P[1, 3] for P in T]), tz_m=np.zeros(3))
+    _, ego = av2_next_sweep(tmp_path / "a")
+    np.testing.assert_allclose(ego, np.linalg.inv(T[2]) @ T[0], atol=1e-9)
+    # Labels on the second sweep: the third is the pair's target, and nothing follows it.
+    make_av2_log(tmp_path / "b", labelled=28)
+    assert av2_next_sweep(tmp_path / "b") is None
 
 
 def test_av2_log_prefers_ego_motion_npz(tmp_path: Path) -> None:

@@ -251,3 +251,39 @@ def test_sfl_label_gives_a_sequence_its_next_scan_unless_told_not_to(tmp_path, t
     res = runner.invoke(app, ["fits", str(root), str(fits[0]["pair_id"]), "--json"])
     assert res.exit_code == 0, res.output
     assert json.loads(res.output)["fits"][0]["next_scan"] == "not used: no next scan given"
+
+
+def test_sfl_estimate_on_an_av2_log_uses_its_next_sweep(tmp_path):
+    import pyarrow as pa
+    import pyarrow.feather as feather
+    from typer.testing import CliRunner
+
+    from app.cli import app
+    from sfl_core.labeller.fit import load_fit
+    from sfl_core.synthetic import simulate_pair
+
+    sim = simulate_pair("tiny", seed=2)
+    lidar = tmp_path / "log" / "sensors" / "lidar"
+    lidar.mkdir(parents=True)
+    stamps = (315966265259836000, 315966265360032000, 315966265459836000)
+    for ns, pts in zip(stamps, (sim.pair.pc1, sim.pair.pc2, sim.next_scan().points)):
+        feather.write_feather(pa.table({c: pts[:, k].astype(np.float32) for k, c in enumerate("xyz")}),
+                              lidar / f"{ns}.feather")
+    f = sim.pair.flow.astype(np.float32)
+    feather.write_feather(pa.table({"flow_tx_m": f[:, 0], "flow_ty_m": f[:, 1], "flow_tz_m": f[:, 2]}),
+                          tmp_path / "log" / "flow_labels.feather")
+    runner = CliRunner()
+    out = tmp_path / "fit.npz"
+    res = runner.invoke(app, ["estimate", "--pair", str(tmp_path / "log"), "--out", str(out), "--preset", "fast"])
+    assert res.exit_code == 0, res.output
+    assert f"next scan (the log's next sweep {stamps[2]}.feather): " in res.output
+    report = load_fit(out).info["next_scan"]
+    assert "found" in report and report["scan"].endswith(f"{stamps[2]}.feather")
+    res = runner.invoke(app, ["estimate", "--pair", str(tmp_path / "log"), "--out", str(out), "--preset", "fast",
+                              "--no-next-scan"])
+    assert res.exit_code == 0, res.output
+    assert "next scan" not in res.output and load_fit(out).info["next_scan"] == {"skipped": "no next scan given"}
+    res = runner.invoke(app, ["estimate", "--pair", str(tmp_path / "log"), "--out", str(out), "--next",
+                              str(lidar / f"{stamps[2]}.feather"), "--no-next-scan"])
+    assert res.exit_code != 0 and "not both" in res.output
+

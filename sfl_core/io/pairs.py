@@ -171,17 +171,52 @@ def av2_labelled_sweeps(root: str | Path) -> tuple[Path, Path]:
     """The two sweeps ``(source, target)`` of an Argoverse 2 log that its ``flow_labels.feather``
     labels: the sweep with as many points as the label file has rows, and the next one. Reads only
     the files' row counts. Raises :class:`ScanFormatError` naming the file when it cannot tell."""
+    return _labelled_sweeps(Path(root), _label_rows(Path(root)))
+
+
+def _label_rows(root: Path) -> int:
+    """The row count of a log's ``flow_labels.feather`` (read from its metadata)."""
     import pyarrow.feather as feather
 
-    label_file = Path(root) / "flow_labels.feather"
+    label_file = root / "flow_labels.feather"
     try:
-        n = feather.read_table(label_file, columns=["flow_tx_m"], memory_map=True).num_rows
+        return feather.read_table(label_file, columns=["flow_tx_m"], memory_map=True).num_rows
     except (OSError, ValueError, KeyError) as exc:
         raise ScanFormatError(label_file, f"could not be read as an AV2 flow label table: {exc}") from None
-    return _labelled_sweeps(Path(root), n)
+
+
+def av2_next_sweep(root: str | Path) -> tuple[Path, np.ndarray | None] | None:
+    """The sweep after the two that an Argoverse 2 log's ``flow_labels.feather`` labels (see
+    :func:`av2_labelled_sweeps`), the scan that shows a slow mover moving on, and the ego motion
+    (4,4) from the source sweep to it from the log's ``city_SE3_egovehicle.feather`` (None when
+    the poses lack either timestamp). None when the target is the log's last sweep. Raises
+    :class:`ScanFormatError` as :func:`av2_labelled_sweeps` does."""
+    root = Path(root)
+    sweeps, k = _labelled_index(root, _label_rows(root))
+    if k + 2 >= len(sweeps):
+        return None
+    pose_file = root / "city_SE3_egovehicle.feather"
+    ego = _pose_motion(pose_file, sweeps[k], sweeps[k + 2]) if pose_file.is_file() else None
+    return sweeps[k + 2], ego
+
+
+def _pose_motion(pose_file: Path, first: Path, second: Path) -> np.ndarray | None:
+    """The ego motion (4,4) from sweep ``first`` to sweep ``second`` (files named by their
+    timestamp in ns) by the log's poses; None when the poses lack either timestamp."""
+    ts, T = read_av2_poses(pose_file)
+    want = np.array([int(first.stem), int(second.stem)], dtype=np.int64)
+    at = np.clip(np.searchsorted(ts, want), 0, len(ts) - 1)
+    return relative_transform(T[at[0]], T[at[1]]) if np.all(ts[at] == want) else None
 
 
 def _labelled_sweeps(root: Path, n: int) -> tuple[Path, Path]:
+    sweeps, k = _labelled_index(root, n)
+    return sweeps[k], sweeps[k + 1]
+
+
+def _labelled_index(root: Path, n: int) -> tuple[list[Path], int]:
+    """The log's sweeps in time order and the index of the one with ``n`` points (the labelled
+    source), which has a next sweep."""
     label_file = root / "flow_labels.feather"
     lidar = root / "sensors" / "lidar"
     sweeps = sorted((f for f in lidar.glob("*.feather") if f.stem.isdigit()), key=lambda f: int(f.stem))
@@ -197,7 +232,7 @@ def _labelled_sweeps(root: Path, n: int) -> tuple[Path, Path]:
     k = match[0]
     if k + 1 >= len(sweeps):
         raise ScanFormatError(label_file, f"labels the last sweep {sweeps[k].name}, which has no next sweep to pair with")
-    return sweeps[k], sweeps[k + 1]
+    return sweeps, k
 
 
 def _load_av2_log(root: Path) -> ScanPair:
@@ -229,14 +264,9 @@ def _load_av2_log(root: Path) -> ScanPair:
             ego_T = _transform(ego_file, z["ego_motion"], "ego_motion")
         notes.append("ego_T from ego_motion.npz")
     elif (root / "city_SE3_egovehicle.feather").is_file():
-        ts, T = read_av2_poses(root / "city_SE3_egovehicle.feather")
-        want = np.array([int(f1.stem), int(f2.stem)], dtype=np.int64)
-        at = np.clip(np.searchsorted(ts, want), 0, len(ts) - 1)
-        if np.all(ts[at] == want):
-            ego_T = relative_transform(T[at[0]], T[at[1]])
-            notes.append("ego_T from city_SE3_egovehicle poses")
-        else:
-            notes.append("city_SE3_egovehicle has no pose at the sweep timestamps, so ego_T is unknown")
+        ego_T = _pose_motion(root / "city_SE3_egovehicle.feather", f1, f2)
+        notes.append("ego_T from city_SE3_egovehicle poses" if ego_T is not None
+                     else "city_SE3_egovehicle has no pose at the sweep timestamps, so ego_T is unknown")
     return _build(
         label_file,
         pc1=scan1.points, pc2=scan2.points, valid1=scan1.valid, valid2=scan2.valid, flow=flow,
