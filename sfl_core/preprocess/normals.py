@@ -34,17 +34,9 @@ def estimate_normals(
     non-finite normal) get the unit direction from the point to the sensor instead, or +z for a
     point at the sensor itself, so no NaN is ever returned.
     """
-    pts = _check_points("points", points)
-    if not isinstance(knn, (int, np.integer)) or knn < 3:
-        raise ValueError(f"normals knn must be an int >= 3, got {knn!r}")
+    pts, origin = _check_normals_input(points, knn, sensor_origin)
     if radius is not None and (not np.isfinite(radius) or radius <= 0):
         raise ValueError(f"normals radius must be None or a positive number of metres, got {radius!r}")
-    origin = np.asarray(sensor_origin, dtype=np.float64)
-    if origin.shape != (3,) or not np.all(np.isfinite(origin)):
-        raise ValueError(f"sensor_origin must be 3 finite numbers, got {sensor_origin!r}")
-    n_bad = int(np.count_nonzero(~np.isfinite(pts).all(axis=1)))
-    if n_bad:
-        raise ValueError(f"points has {n_bad} rows with non-finite coordinates; drop them before estimating normals")
     rows = None
     if at is not None:
         rows = np.asarray(at)
@@ -83,6 +75,21 @@ def estimate_normals(
     return _finish(normals, to_sensor, fallback, bad)
 
 
+def _check_normals_input(points, knn, sensor_origin) -> tuple[np.ndarray, np.ndarray]:
+    """``(points, origin (3,) float64)`` once ``points`` is a finite (N,3) float array, ``knn`` an
+    int >= 3 and ``sensor_origin`` three finite numbers; ``ValueError`` naming the problem else."""
+    pts = _check_points("points", points)
+    if not isinstance(knn, (int, np.integer)) or knn < 3:
+        raise ValueError(f"normals knn must be an int >= 3, got {knn!r}")
+    origin = np.asarray(sensor_origin, dtype=np.float64)
+    if origin.shape != (3,) or not np.all(np.isfinite(origin)):
+        raise ValueError(f"sensor_origin must be 3 finite numbers, got {sensor_origin!r}")
+    n_bad = int(np.count_nonzero(~np.isfinite(pts).all(axis=1)))
+    if n_bad:
+        raise ValueError(f"points has {n_bad} rows with non-finite coordinates; drop them before estimating normals")
+    return pts, origin
+
+
 def _fallback(to_sensor: np.ndarray) -> np.ndarray:
     """Unit directions to the sensor (+z for a point at the sensor), ``(N,3)`` float64."""
     dist = np.linalg.norm(to_sensor, axis=1)
@@ -118,13 +125,9 @@ class NormalsOnDemand:
 
     def __init__(self, points: np.ndarray, *, knn: int = 30, sensor_origin: Sequence[float] = (0.0, 0.0, 0.0),
                  tree=None) -> None:
-        pts = _check_points("points", points)
-        if not isinstance(knn, (int, np.integer)) or knn < 3:
-            raise ValueError(f"normals knn must be an int >= 3, got {knn!r}")
-        if not np.isfinite(pts).all():
-            raise ValueError("points has rows with non-finite coordinates; drop them before estimating normals")
+        pts, self._origin = _check_normals_input(points, knn, sensor_origin)
         self._p64 = pts.astype(np.float64)
-        self._knn, self._origin = int(knn), np.asarray(sensor_origin, dtype=np.float64).reshape(3)
+        self._knn = int(knn)
         if tree is None:
             from scipy.spatial import cKDTree
 
