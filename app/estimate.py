@@ -73,7 +73,7 @@ def run_estimate(*, source, target, pair, out, preset, frame, points, iters, see
 
     from app.labelling import fit_metrics
     from sfl_core.io import load_pair, load_pair_from_scans, load_scan
-    from sfl_core.io.pairs import av2_next_sweep, detect_pair_format
+    from sfl_core.io.pairs import av2_sweep_after, detect_pair_format
     from sfl_core.labeller.fit import save_fit
     from sfl_core.pipeline import estimate
 
@@ -96,7 +96,7 @@ def run_estimate(*, source, target, pair, out, preset, frame, points, iters, see
     later = None if next_scan is None else load_scan(next_scan, frame=frame)
     later_ego, later_path = None, next_scan
     if later is None and log_next and pair is not None and detect_pair_format(pair) == "av2-log":
-        found = av2_next_sweep(pair)
+        found = av2_sweep_after(p.source[0], p.source[1])  # the pair's two sweeps
         if found is not None:
             later_path, later_ego = found
             later = load_scan(later_path, format="argoverse2")

@@ -14,7 +14,7 @@ from sfl_core.errors import ScanFormatError
 from sfl_core.frames import R_CAMERA_LIDAR, apply_transform, camera_to_lidar, lidar_to_camera
 from sfl_core.io.pairs import (
     SCHEMA_VERSION,
-    av2_next_sweep,
+    av2_sweep_after,
     detect_pair_format,
     load_pair,
     load_pair_from_scans,
@@ -191,7 +191,8 @@ def test_av2_log_adapter(tmp_path: Path) -> None:
 
 def test_av2_log_next_sweep_is_the_one_after_the_pair_with_its_pose(tmp_path: Path) -> None:
     info = make_av2_log(tmp_path / "a")  # labels the first of three sweeps
-    nxt, ego = av2_next_sweep(tmp_path / "a")
+    pair = load_pair(tmp_path / "a")
+    nxt, ego = av2_sweep_after(*pair.source[:2])
     assert nxt.name == f"{info['stamps'][2]}.feather"
     assert ego is None  # the log's poses stop at the second sweep
     # With a pose at the third sweep, the ego motion from the source to it.
@@ -200,11 +201,11 @@ def test_av2_log_next_sweep_is_the_one_after_the_pair_with_its_pose(tmp_path: Pa
     write_feather(tmp_path / "a" / "city_SE3_egovehicle.feather", timestamp_ns=np.array(info["stamps"], np.int64),
                   qw=q[:, 3], qx=q[:, 0], qy=q[:, 1], qz=q[:, 2], tx_m=np.array([P[0, 3] for P in T]),
                   ty_m=np.array([P[1, 3] for P in T]), tz_m=np.zeros(3))
-    _, ego = av2_next_sweep(tmp_path / "a")
+    _, ego = av2_sweep_after(*pair.source[:2])
     np.testing.assert_allclose(ego, np.linalg.inv(T[2]) @ T[0], atol=1e-9)
     # Labels on the second sweep: the third is the pair's target, and nothing follows it.
     make_av2_log(tmp_path / "b", labelled=28)
-    assert av2_next_sweep(tmp_path / "b") is None
+    assert av2_sweep_after(*load_pair(tmp_path / "b").source[:2]) is None
 
 
 def test_av2_log_prefers_ego_motion_npz(tmp_path: Path) -> None:

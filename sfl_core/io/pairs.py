@@ -171,33 +171,29 @@ def av2_labelled_sweeps(root: str | Path) -> tuple[Path, Path]:
     """The two sweeps ``(source, target)`` of an Argoverse 2 log that its ``flow_labels.feather``
     labels: the sweep with as many points as the label file has rows, and the next one. Reads only
     the files' row counts. Raises :class:`ScanFormatError` naming the file when it cannot tell."""
-    return _labelled_sweeps(Path(root), _label_rows(Path(root)))
-
-
-def _label_rows(root: Path) -> int:
-    """The row count of a log's ``flow_labels.feather`` (read from its metadata)."""
     import pyarrow.feather as feather
 
-    label_file = root / "flow_labels.feather"
+    label_file = Path(root) / "flow_labels.feather"
     try:
-        return feather.read_table(label_file, columns=["flow_tx_m"], memory_map=True).num_rows
+        n = feather.read_table(label_file, columns=["flow_tx_m"], memory_map=True).num_rows
     except (OSError, ValueError, KeyError) as exc:
         raise ScanFormatError(label_file, f"could not be read as an AV2 flow label table: {exc}") from None
+    return _labelled_sweeps(Path(root), n)
 
 
-def av2_next_sweep(root: str | Path) -> tuple[Path, np.ndarray | None] | None:
-    """The sweep after the two that an Argoverse 2 log's ``flow_labels.feather`` labels (see
-    :func:`av2_labelled_sweeps`), the scan that shows a slow mover moving on, and the ego motion
-    (4,4) from the source sweep to it from the log's ``city_SE3_egovehicle.feather`` (None when
-    the poses lack either timestamp). None when the target is the log's last sweep. Raises
-    :class:`ScanFormatError` as :func:`av2_labelled_sweeps` does."""
-    root = Path(root)
-    sweeps, k = _labelled_index(root, _label_rows(root))
-    if k + 2 >= len(sweeps):
+def av2_sweep_after(source: str | Path, target: str | Path) -> tuple[Path, np.ndarray | None] | None:
+    """The sweep after ``target`` in its Argoverse 2 log (``sensors/lidar/<timestamp_ns>.feather``),
+    the scan that shows a slow mover of the pair ``source`` -> ``target`` moving on, and the ego
+    motion (4,4) from ``source`` to it from the log's ``city_SE3_egovehicle.feather`` (None when
+    the log has no poses or they lack either timestamp). None when ``target`` is the last sweep."""
+    source, target = Path(source), Path(target)
+    later = sorted((f for f in target.parent.glob("*.feather") if f.stem.isdigit() and int(f.stem) > int(target.stem)),
+                   key=lambda f: int(f.stem))
+    if not later:
         return None
-    pose_file = root / "city_SE3_egovehicle.feather"
-    ego = _pose_motion(pose_file, sweeps[k], sweeps[k + 2]) if pose_file.is_file() else None
-    return sweeps[k + 2], ego
+    pose_file = target.parent.parent.parent / "city_SE3_egovehicle.feather"
+    ego = _pose_motion(pose_file, source, later[0]) if pose_file.is_file() else None
+    return later[0], ego
 
 
 def _pose_motion(pose_file: Path, first: Path, second: Path) -> np.ndarray | None:
@@ -210,13 +206,6 @@ def _pose_motion(pose_file: Path, first: Path, second: Path) -> np.ndarray | Non
 
 
 def _labelled_sweeps(root: Path, n: int) -> tuple[Path, Path]:
-    sweeps, k = _labelled_index(root, n)
-    return sweeps[k], sweeps[k + 1]
-
-
-def _labelled_index(root: Path, n: int) -> tuple[list[Path], int]:
-    """The log's sweeps in time order and the index of the one with ``n`` points (the labelled
-    source), which has a next sweep."""
     label_file = root / "flow_labels.feather"
     lidar = root / "sensors" / "lidar"
     sweeps = sorted((f for f in lidar.glob("*.feather") if f.stem.isdigit()), key=lambda f: int(f.stem))
@@ -232,7 +221,7 @@ def _labelled_index(root: Path, n: int) -> tuple[list[Path], int]:
     k = match[0]
     if k + 1 >= len(sweeps):
         raise ScanFormatError(label_file, f"labels the last sweep {sweeps[k].name}, which has no next sweep to pair with")
-    return sweeps, k
+    return sweeps[k], sweeps[k + 1]
 
 
 def _load_av2_log(root: Path) -> ScanPair:
